@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.axes import N_AXES, Axis
+from shared.command_limits import CommandLimits
 from shared.kinematics import AcHeadKinematics
 from shared.plant import Plant, PlantAxis
 from shared.servo import DiscreteServo, ServoParams, StabilityReport, discretize, stability_report
@@ -44,6 +45,8 @@ class Machine:
     encoder_resolution : tuple of 5 floats
         Position quantum per axis, m or rad.
     description : str
+    command_limit_override : CommandLimits or None
+        Separate command limits declared by the machine file; None: the axis limits.
     """
 
     name: str
@@ -53,6 +56,18 @@ class Machine:
     limits: tuple[AxisLimits, ...]
     encoder_resolution: tuple[float, ...]
     description: str = ""
+    command_limit_override: CommandLimits | None = None
+
+    @property
+    def command_limits(self) -> CommandLimits:
+        """What every command stream (planned and applied) must stay within, per axis."""
+        if self.command_limit_override is not None:
+            return self.command_limit_override
+        return CommandLimits(
+            velocity=tuple(lim.velocity_max for lim in self.limits),
+            acceleration=tuple(lim.acceleration_max for lim in self.limits),
+            jerk=tuple(lim.jerk_max for lim in self.limits),
+        )
 
     def discrete_servos(self) -> tuple[DiscreteServo, ...]:
         """ZOH model of each axis at the cycle time."""
