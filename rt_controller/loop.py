@@ -70,6 +70,7 @@ _UNDERRUN = int(StatusFlag.UNDERRUN)
 _WATCHDOG = int(StatusFlag.WATCHDOG)
 _LIMITED = int(StatusFlag.FEEDBACK_LIMITED)
 _HOLD_GEN = int(StatusFlag.HOLD_GENERATED)
+_CMD_LIMIT = int(StatusFlag.COMMAND_LIMIT)
 _LAST = int(CommandFlag.LAST)
 _U32_MAX = 0xFFFF_FFFF
 # Where _publish writes each ST_TwinStatus member: index into the u64/f64 view of the struct
@@ -94,6 +95,7 @@ _STATUS_SLOTS = {
     "nCmdFill": 37,
     "nCommandAck": 38,
     "nLastError": 39,
+    "nCmdLimitCycles": 40,
 }
 
 
@@ -115,6 +117,9 @@ class LoopError(IntEnum):
     """A control command not allowed in the current state (no state change)."""
     UNKNOWN_COMMAND = 7
     """``stControl.nCommand`` is not a :class:`ControlCommand` (no state change)."""
+    FOLLOWING_ERROR = 8
+    """A drive faulted on its following-error window and disabled itself (FAULT; the other
+    axes make the controlled stop). ``sLastError`` names axis, error and window."""
     INTERNAL = 99
     """An unexpected exception inside the cycle (FAULT; the plant is frozen until START)."""
 
@@ -324,7 +329,13 @@ class TwinLoop:
         self._clock = clock_ns
         self._kin = machine.kinematics
         self._fb = ContourFeedback(machine.kinematics, 0.0, [1.0] * N_AXES)
-        self._online = OnlineCycle(machine.kinematics, plant, self._fb, estimator_capacity)
+        self._online = OnlineCycle(
+            machine.kinematics,
+            plant,
+            self._fb,
+            estimator_capacity,
+            command_limits=machine.command_limits,
+        )
         self._stop = JerkLimitedStop(machine.limits, machine.cycle_time_s)
         self._watchdog_default_ns = round(watchdog_default_s * 1e9)
         self._window = LatenessWindow(max(round(lateness_window_s / machine.cycle_time_s), 1))
@@ -357,6 +368,7 @@ class TwinLoop:
         self._c_pre = _member_index(c, "fAxisPrecomp", 8)
         self._c_tip = _member_index(c, "fTipRef", 8)
         self._c_ori = _member_index(c, "fOriRef", 8)
+        self._c_toff = _member_index(c, "fTorqueOffset", 8)
         self._c_flags = _member_index(c, "nFlags", 4)
         if self._c_tip + 3 != self._c_ori:
             raise ContractError("fTipRef and fOriRef must be adjacent")
@@ -394,6 +406,7 @@ class TwinLoop:
         # Per-cycle float buffers (plain lists, reused).
         self._ref = [0.0] * 6
         self._ur = [0.0] * N_AXES
+        self._toff = [0.0] * N_AXES
         self._cmd = [0.0] * N_AXES
         self._pos = [0.0] * N_AXES
         self._vel = [0.0] * N_AXES
@@ -416,6 +429,7 @@ class TwinLoop:
         self._pending_stop = False
         self._hold_flags = 0
         self._dead = False
+        self._fault_seen = False
         self._job = 0
         self._run_cycle = 0
         self.cycles = 0
@@ -534,12 +548,15 @@ class TwinLoop:
             est = online.estimate
             self._ttp = est[0]
             self._tori = est[1]
-            self._write_sample(self._hold_flags if generated else 0)
+            flags = self._hold_flags if generated else 0
+            self._write_sample(flags | _CMD_LIMIT if online.over_limit else flags)
             self._act = online.position
         else:
             self.plant.step(cmd, self._pos, self._vel, self._cur)
             self._shift_history(cmd)
             self._act = self._pos
+        if self.plant.fault_axis >= 0 and not self._fault_seen:
+            self._drive_fault()
         if not stop.active:
             if self._sampling and self.state != _RUNNING:
                 self._sampling = False
@@ -561,6 +578,13 @@ class TwinLoop:
         a2 = d[i + 2]
         a3 = d[i + 3]
         a4 = d[i + 4]
+        i = base + self._c_toff
+        t0 = d[i]
+        t1 = d[i + 1]
+        t2 = d[i + 2]
+        t3 = d[i + 3]
+        t4 = d[i + 4]
+        total += t0 + t1 + t2 + t3 + t4
         i = base + self._c_tip
         px = d[i]
         py = d[i + 1]
@@ -603,21 +627,31 @@ class TwinLoop:
         ref[3] = oi
         ref[4] = oj
         ref[5] = ok
+        toff = self._toff
+        toff[0] = t0
+        toff[1] = t1
+        toff[2] = t2
+        toff[3] = t3
+        toff[4] = t4
         if job == 0:
             self._begin_plant(ur)
         online = self._online
         fb_on = self._fb_on
-        online.run(ur, ref, fb_on)
+        online.run(ur, ref, fb_on, toff)
         self._shift_history(online.applied)
         est = online.estimate
         self._ttp = est[0]
         self._tori = est[1]
-        self._write_sample(_LIMITED if fb_on and self._fb.limited else 0)
+        flags = _LIMITED if fb_on and self._fb.limited else 0
+        self._write_sample(flags | _CMD_LIMIT if online.over_limit else flags)
         self._act = online.position
         r += 1
         self._read_index = r
         self._q[self._i_cmd_read] = r
         self._job = job + 1
+        if self.plant.fault_axis >= 0 and not self._fault_seen:
+            self._drive_fault()
+            return True
         if self._w[base * 2 + self._c_flags] & _LAST:
             self.state = _DONE
             self._sampling = False
@@ -728,6 +762,8 @@ class TwinLoop:
         sw[i + 3] = fill if 0 <= fill <= _U32_MAX else 0
         sw[i + 4] = self._ack
         sw[i + 5] = self._last_error
+        n_limit = self._online.limit_cycles
+        sw[i + 6] = n_limit if n_limit <= _U32_MAX else _U32_MAX
         self.image.publish_status(self._status)
         self._hdr[self._hb_slot] = now_ns
 
@@ -817,6 +853,7 @@ class TwinLoop:
         """First record of a run: the plant at rest at ``u_r(0)``, noise re-seeded."""
         self.plant.reset(q0)
         self._dead = False
+        self._fault_seen = False
         for q in range(N_AXES):
             v = q0[q]
             self._u1[q] = v
@@ -840,6 +877,20 @@ class TwinLoop:
             # Nothing of this run reached the drives: it has no samples (and no reference).
             self._sampling = False
 
+    def _drive_fault(self) -> None:
+        """A drive disabled itself on its following-error window: FAULT, the others stop.
+
+        The faulted axis' command follows its actual position (as an NC does for a disabled
+        drive), so its part of the controlled stop is a standstill there.
+        """
+        self._fault_seen = True
+        q = self.plant.fault_axis
+        actual = self._online.position[q] if self._sampling else self._pos[q]
+        self._u1[q] = actual
+        self._u2[q] = actual
+        self._u3[q] = actual
+        self._fault(LoopError.FOLLOWING_ERROR, self.plant.fault_text())
+
     def _drop_records(self) -> None:
         w = self._q[self._i_cmd_write]
         self._read_index = w
@@ -859,6 +910,7 @@ class TwinLoop:
             ("fAxisPrecomp", self._c_pre, N_AXES),
             ("fTipRef", self._c_tip, 3),
             ("fOriRef", self._c_ori, 3),
+            ("fTorqueOffset", self._c_toff, N_AXES),
         ):
             for j in range(count):
                 if not math.isfinite(d[base + index + j]):

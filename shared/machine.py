@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from shared.axes import N_AXES, Axis
 from shared.command_limits import CommandLimits
 from shared.kinematics import AcHeadKinematics
-from shared.plant import Plant, PlantAxis
+from shared.plant import DriveLimits, Plant, PlantAxis
 from shared.servo import DiscreteServo, ServoParams, StabilityReport, discretize, stability_report
 
 
@@ -47,6 +47,11 @@ class Machine:
     description : str
     command_limit_override : CommandLimits or None
         Separate command limits declared by the machine file; None: the axis limits.
+    command_limit_rationale : str
+        Why the file declares them (``"X: ...; A: ..."``), "" without an override.
+    drives : tuple of 5 DriveLimits, or ()
+        Peak current, motor speed and following-error window per axis; () or a
+        :class:`DriveLimits` with infinities: no limit.
     """
 
     name: str
@@ -57,6 +62,12 @@ class Machine:
     encoder_resolution: tuple[float, ...]
     description: str = ""
     command_limit_override: CommandLimits | None = None
+    command_limit_rationale: str = ""
+    drives: tuple[DriveLimits, ...] = ()
+
+    def drive(self, axis: int) -> DriveLimits:
+        """The drive limits of ``axis`` (no limits if the machine file declares none)."""
+        return self.drives[axis] if self.drives else DriveLimits()
 
     @property
     def command_limits(self) -> CommandLimits:
@@ -81,13 +92,20 @@ class Machine:
         """One limit of all axes ``(5,)``: velocity_max, acceleration_max or jerk_max."""
         return np.array([getattr(lim, name) for lim in self.limits])
 
-    def model_plant(self, *, friction: bool = True, quantise: bool = False) -> Plant:
-        """A :class:`Plant` equal to this machine's own model (the twin's simulation)."""
+    def model_plant(
+        self, *, friction: bool = True, quantise: bool = False, drives: bool = False
+    ) -> Plant:
+        """A :class:`Plant` equal to this machine's own model (the twin's simulation).
+
+        ``drives``: with the machine's drive limits (current, speed, following-error window);
+        by default the linear model MPCC sees.
+        """
         axes = [
             PlantAxis(
                 servo=self.servo[q],
                 encoder_resolution=self.encoder_resolution[q] if quantise else 0.0,
                 friction=friction,
+                drive=self.drive(q) if drives else DriveLimits(),
             )
             for q in range(N_AXES)
         ]

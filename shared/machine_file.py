@@ -24,10 +24,11 @@ from pydantic import (
 )
 
 from shared.axes import LINEAR_AXES, Axis
+from shared.command_limits import CommandLimits
 from shared.errors import ConfigError, ContourTwinError
 from shared.kinematics import AcHeadKinematics
 from shared.machine import AxisLimits, Machine, PlantSpec
-from shared.plant import Disturbance, PlantAxis
+from shared.plant import Disturbance, DriveLimits, PlantAxis
 from shared.servo import ServoParams, stability_report
 from shared.units import M_PER_MM, M_PER_UM, RAD_PER_DEG
 
@@ -66,6 +67,59 @@ class _TravelMixin(_Strict):
         raise NotImplementedError
 
 
+def _one_speed(section: Any) -> None:
+    given = [
+        name
+        for name in ("motor_speed_max_m_per_s", "motor_speed_max_rpm")
+        if getattr(section, name, None) is not None
+    ]
+    if len(given) > 1:
+        raise ValueError("give motor_speed_max_m_per_s or motor_speed_max_rpm, not both")
+
+
+class LinearDriveSection(_Strict):
+    """The drive of a linear axis: peak current, motor speed (m/s for a linear motor, rpm for a
+    rotary motor on a screw), following-error window (mm)."""
+
+    current_max_a: PositiveFloat
+    motor_speed_max_m_per_s: PositiveFloat | None = None
+    motor_speed_max_rpm: PositiveFloat | None = None
+    following_error_window_mm: PositiveFloat
+
+    @model_validator(mode="after")
+    def _speed(self) -> Any:
+        _one_speed(self)
+        if self.motor_speed_max_m_per_s is None and self.motor_speed_max_rpm is None:
+            raise ValueError("give motor_speed_max_m_per_s (linear motor) or motor_speed_max_rpm")
+        return self
+
+
+class RotaryDriveSection(_Strict):
+    """The drive of a rotary axis (torque motor): peak current, speed (rpm), window (deg)."""
+
+    current_max_a: PositiveFloat
+    motor_speed_max_rpm: PositiveFloat
+    following_error_window_deg: PositiveFloat
+
+
+class LinearCommandLimitsSection(_Strict):
+    """Separate command limits of a linear axis (mm), with the reason they differ."""
+
+    velocity_mm_per_s: PositiveFloat
+    acceleration_mm_per_s2: PositiveFloat
+    jerk_mm_per_s3: PositiveFloat
+    rationale: Annotated[str, Strict(), Field(min_length=1)]
+
+
+class RotaryCommandLimitsSection(_Strict):
+    """Separate command limits of a rotary axis (deg), with the reason they differ."""
+
+    velocity_deg_per_s: PositiveFloat
+    acceleration_deg_per_s2: PositiveFloat
+    jerk_deg_per_s3: PositiveFloat
+    rationale: Annotated[str, Strict(), Field(min_length=1)]
+
+
 class LinearAxisSection(_TravelMixin):
     """A linear axis: lengths in mm."""
 
@@ -75,6 +129,21 @@ class LinearAxisSection(_TravelMixin):
     acceleration_mm_per_s2: PositiveFloat
     jerk_mm_per_s3: PositiveFloat
     encoder_resolution_um: NonNegativeFloat
+    drive: LinearDriveSection | None = None
+    command_limits: LinearCommandLimitsSection | None = None
+
+    @model_validator(mode="after")
+    def _linear_motor(self) -> Any:
+        if (
+            self.drive is not None
+            and self.drive.motor_speed_max_m_per_s is not None
+            and self.servo.rg != 1.0
+        ):
+            raise ValueError(
+                "drive.motor_speed_max_m_per_s is for a linear motor (servo.rg = 1); "
+                "a rotary motor on a screw takes drive.motor_speed_max_rpm"
+            )
+        return self
 
     def travel(self) -> tuple[float, float]:
         return self.travel_mm
@@ -89,6 +158,8 @@ class RotaryAxisSection(_TravelMixin):
     acceleration_deg_per_s2: PositiveFloat
     jerk_deg_per_s3: PositiveFloat
     encoder_counts_per_rev: Annotated[int, Strict(), Field(ge=0)]
+    drive: RotaryDriveSection | None = None
+    command_limits: RotaryCommandLimitsSection | None = None
 
     def travel(self) -> tuple[float, float]:
         return self.travel_deg
@@ -171,18 +242,75 @@ class SensorSection(_Strict):
     velocity_noise_std: NonNegativeFloat = 0.0  # m/s or rad/s (axis velocity)
 
 
+DriveFactor = Annotated[float, Strict(), Field(gt=0, le=100, allow_inf_nan=False)]
+
+
+class PlantLinearDriveSection(_Strict):
+    """The true drive of a linear axis: a factor on the machine file's value or a value."""
+
+    current_max_a_factor: DriveFactor = 1.0
+    current_max_a: PositiveFloat | None = None
+    motor_speed_max_factor: DriveFactor = 1.0
+    motor_speed_max_m_per_s: PositiveFloat | None = None
+    motor_speed_max_rpm: PositiveFloat | None = None
+    following_error_window_factor: DriveFactor = 1.0
+    following_error_window_mm: PositiveFloat | None = None
+
+    @model_validator(mode="after")
+    def _not_both(self) -> Any:
+        _one_speed(self)
+        _drive_not_both(self, "following_error_window_mm")
+        return self
+
+
+class PlantRotaryDriveSection(_Strict):
+    """The true drive of a rotary axis: a factor on the machine file's value or a value."""
+
+    current_max_a_factor: DriveFactor = 1.0
+    current_max_a: PositiveFloat | None = None
+    motor_speed_max_factor: DriveFactor = 1.0
+    motor_speed_max_rpm: PositiveFloat | None = None
+    following_error_window_factor: DriveFactor = 1.0
+    following_error_window_deg: PositiveFloat | None = None
+
+    @model_validator(mode="after")
+    def _not_both(self) -> Any:
+        _drive_not_both(self, "following_error_window_deg")
+        return self
+
+
+def _drive_not_both(section: Any, window_key: str) -> None:
+    pairs = (
+        ("current_max_a", ("current_max_a",)),
+        ("motor_speed_max", ("motor_speed_max_m_per_s", "motor_speed_max_rpm")),
+        ("following_error_window", (window_key,)),
+    )
+    for stem, keys in pairs:
+        for key in keys:
+            if getattr(section, key, None) is not None and getattr(section, stem + "_factor") != 1:
+                raise ValueError(f"give either {key} or {stem}_factor, not both")
+
+
 class PlantAxisSection(_Strict):
     servo: PlantServoSection = PlantServoSection()
     disturbance: DisturbanceSection = DisturbanceSection()
     sensor: SensorSection = SensorSection()
 
 
+class PlantLinearAxisSection(PlantAxisSection):
+    drive: PlantLinearDriveSection = PlantLinearDriveSection()
+
+
+class PlantRotaryAxisSection(PlantAxisSection):
+    drive: PlantRotaryDriveSection = PlantRotaryDriveSection()
+
+
 class PlantAxesSection(_Strict):
-    X: PlantAxisSection = PlantAxisSection()
-    Y: PlantAxisSection = PlantAxisSection()
-    Z: PlantAxisSection = PlantAxisSection()
-    A: PlantAxisSection = PlantAxisSection()
-    C: PlantAxisSection = PlantAxisSection()
+    X: PlantLinearAxisSection = PlantLinearAxisSection()
+    Y: PlantLinearAxisSection = PlantLinearAxisSection()
+    Z: PlantLinearAxisSection = PlantLinearAxisSection()
+    A: PlantRotaryAxisSection = PlantRotaryAxisSection()
+    C: PlantRotaryAxisSection = PlantRotaryAxisSection()
 
 
 class PlantFile(_Strict):
@@ -231,6 +359,56 @@ def _servo(section: ServoSection) -> ServoParams:
     return ServoParams(**section.model_dump())
 
 
+RAD_S_PER_RPM = 2.0 * math.pi / 60.0
+
+
+def _drive(sec: LinearAxisSection | RotaryAxisSection) -> DriveLimits:
+    drive = sec.drive
+    if drive is None:
+        return DriveLimits()
+    if isinstance(drive, LinearDriveSection):
+        window = drive.following_error_window_mm * M_PER_MM
+        speed = (
+            drive.motor_speed_max_m_per_s
+            if drive.motor_speed_max_m_per_s is not None
+            else (drive.motor_speed_max_rpm or math.inf) * RAD_S_PER_RPM
+        )
+    else:
+        window = drive.following_error_window_deg * RAD_PER_DEG
+        speed = drive.motor_speed_max_rpm * RAD_S_PER_RPM
+    return DriveLimits(
+        current_max_a=drive.current_max_a, motor_speed_max=speed, following_error_window=window
+    )
+
+
+def _command_limits(
+    file: MachineFile, limits: list[AxisLimits]
+) -> tuple[CommandLimits | None, str]:
+    sections = [getattr(file.axes, axis.name).command_limits for axis in Axis]
+    if all(s is None for s in sections):
+        return None, ""
+    vel: list[float] = []
+    acc: list[float] = []
+    jerk: list[float] = []
+    reasons: list[str] = []
+    for axis, sec, lim in zip(Axis, sections, limits, strict=True):
+        if sec is None:
+            vel.append(lim.velocity_max)
+            acc.append(lim.acceleration_max)
+            jerk.append(lim.jerk_max)
+        elif isinstance(sec, LinearCommandLimitsSection):
+            vel.append(sec.velocity_mm_per_s * M_PER_MM)
+            acc.append(sec.acceleration_mm_per_s2 * M_PER_MM)
+            jerk.append(sec.jerk_mm_per_s3 * M_PER_MM)
+            reasons.append(f"{axis.name}: {sec.rationale}")
+        else:
+            vel.append(sec.velocity_deg_per_s * RAD_PER_DEG)
+            acc.append(sec.acceleration_deg_per_s2 * RAD_PER_DEG)
+            jerk.append(sec.jerk_deg_per_s3 * RAD_PER_DEG)
+            reasons.append(f"{axis.name}: {sec.rationale}")
+    return CommandLimits(tuple(vel), tuple(acc), tuple(jerk)), "; ".join(reasons)
+
+
 def machine_from_file(file: MachineFile, source: str = "") -> Machine:
     """Convert a validated :class:`MachineFile` to SI domain objects."""
     axes = file.axes
@@ -239,9 +417,11 @@ def machine_from_file(file: MachineFile, source: str = "") -> Machine:
     limits: list[AxisLimits] = []
     encoders: list[float] = []
     servos: list[ServoParams] = []
+    drives: list[DriveLimits] = []
     for axis in Axis:
         sec = getattr(axes, axis.name)
         servos.append(_servo(sec.servo))
+        drives.append(_drive(sec))
         if axis in LINEAR_AXES:
             travel_min.append(sec.travel_mm[0] * M_PER_MM)
             travel_max.append(sec.travel_mm[1] * M_PER_MM)
@@ -276,6 +456,7 @@ def machine_from_file(file: MachineFile, source: str = "") -> Machine:
         travel_min=tuple(travel_min),
         travel_max=tuple(travel_max),
     )
+    override, rationale = _command_limits(file, limits)
     return Machine(
         name=file.name,
         cycle_time_s=file.cycle_time_s,
@@ -284,6 +465,9 @@ def machine_from_file(file: MachineFile, source: str = "") -> Machine:
         limits=tuple(limits),
         encoder_resolution=tuple(encoders),
         description=file.description or source,
+        command_limit_override=override,
+        command_limit_rationale=rationale,
+        drives=tuple(drives),
     )
 
 
@@ -301,7 +485,7 @@ def plant_from_file(file: PlantFile, machine: Machine) -> PlantSpec:
     """Apply a validated :class:`PlantFile` to ``machine``'s parameters."""
     axes: list[PlantAxis] = []
     for axis in Axis:
-        sec: PlantAxisSection = getattr(file.axes, axis.name)
+        sec: PlantLinearAxisSection | PlantRotaryAxisSection = getattr(file.axes, axis.name)
         base = machine.servo[axis]
         values: dict[str, float] = {}
         for name in ("kp", "kv", "kiv", "kt", "rg", "jm", "cm", "fc"):
@@ -309,6 +493,33 @@ def plant_from_file(file: PlantFile, machine: Machine) -> PlantSpec:
             factor = getattr(sec.servo, name + "_factor")
             values[name] = explicit if explicit is not None else getattr(base, name) * factor
         dist = sec.disturbance
+        base_drive = machine.drive(axis)
+        drv = sec.drive
+        current = (
+            drv.current_max_a
+            if drv.current_max_a is not None
+            else base_drive.current_max_a * drv.current_max_a_factor
+        )
+        speed_m_per_s = getattr(drv, "motor_speed_max_m_per_s", None)
+        if speed_m_per_s is not None and values["rg"] != 1.0:
+            raise ContourTwinError(
+                f"axes.{axis.name}.drive.motor_speed_max_m_per_s is for a linear motor "
+                "(rg = 1); give motor_speed_max_rpm"
+            )
+        if speed_m_per_s is not None:
+            speed = speed_m_per_s
+        elif drv.motor_speed_max_rpm is not None:
+            speed = drv.motor_speed_max_rpm * RAD_S_PER_RPM
+        else:
+            speed = base_drive.motor_speed_max * drv.motor_speed_max_factor
+        window_mm = getattr(drv, "following_error_window_mm", None)
+        window_deg = getattr(drv, "following_error_window_deg", None)
+        if window_mm is not None:
+            window = window_mm * M_PER_MM
+        elif window_deg is not None:
+            window = window_deg * RAD_PER_DEG
+        else:
+            window = base_drive.following_error_window * drv.following_error_window_factor
         axes.append(
             PlantAxis(
                 servo=ServoParams(**values),
@@ -324,6 +535,9 @@ def plant_from_file(file: PlantFile, machine: Machine) -> PlantSpec:
                 ),
                 current_noise_std=sec.sensor.current_noise_std,
                 velocity_noise_std=sec.sensor.velocity_noise_std,
+                drive=DriveLimits(
+                    current_max_a=current, motor_speed_max=speed, following_error_window=window
+                ),
             )
         )
     return PlantSpec(name=file.name, axes=tuple(axes), seed=file.seed, description=file.description)

@@ -22,6 +22,7 @@ from shared.machine import Machine
 from shared.online import OnlineCycle
 from shared.plant import Plant, PlantTrace
 from shared.units import MRAD_PER_RAD, UM_PER_M
+from shared.validate import as_float_array
 
 Array = NDArray[np.float64]
 
@@ -126,7 +127,15 @@ def predict(machine: Machine, commands: Array) -> PlantTrace:
 
 @dataclass(frozen=True, slots=True)
 class OnlineTrace:
-    """Per-cycle record of :func:`run_online`, ``(n, ...)``."""
+    """Per-cycle record of :func:`run_online`, ``(n, ...)``.
+
+    ``correction`` is the correction actually applied (``applied - u_r``, after the command
+    limiter), ``limited`` whether Eq. 26 clipped at Δu_max. ``over_limit (n,)``: the applied
+    command exceeded a command limit in that cycle; ``command_limit_cycles (n,)``: such cycles
+    so far (the rt_controller's ``nCmdLimitCycles``). A drive fault (following error) is
+    reported, not raised: ``fault_cycle`` / ``fault_axis`` (-1: none) and ``fault_text``
+    (the rt_controller's ``sLastError``); the run goes on with that axis' drive disabled.
+    """
 
     position: Array
     velocity: Array
@@ -137,6 +146,16 @@ class OnlineTrace:
     tori_error_rad: Array
     iterations: NDArray[np.int64]
     limited: NDArray[np.bool_]
+    over_limit: NDArray[np.bool_] | None = None
+    command_limit_cycles: NDArray[np.int64] | None = None
+    fault_cycle: int = -1
+    fault_axis: int = -1
+    fault_text: str = ""
+
+    @property
+    def faulted(self) -> bool:
+        """True if a drive faulted during the run."""
+        return self.fault_axis >= 0
 
 
 def run_online(
@@ -148,13 +167,22 @@ def run_online(
     k_ce: float = 0.0,
     du_max: tuple[float, ...] = (2e-5, 2e-5, 2e-5, 0.02, 0.02),
     feedback: bool = False,
+    torque_offset: Array | None = None,
 ) -> OnlineTrace:
     """Run ``u_r (n, 5)`` with references ``pose_ref (n, 6)`` through ``plant`` cycle by cycle
-    with the rt_controller's code (estimation, optional Eq. 26 feedback), from rest at u_r[0]."""
+    with the rt_controller's code (estimation, optional Eq. 26 feedback through the command
+    limiter with ``machine.command_limits``), from rest at u_r[0].
+
+    ``torque_offset (n, 5)`` (N m or N, motor side; None: zeros) is the drives' torque
+    feed-forward per cycle, as ``ST_TwinCommand.fTorqueOffset``.
+    """
     n = u_r.shape[0]
+    offsets = None
+    if torque_offset is not None:
+        offsets = as_float_array("torque_offset", torque_offset, (n, N_AXES)).tolist()
     plant.reset(u_r[0])
     fb = ContourFeedback(machine.kinematics, k_ce, du_max)
-    cyc = OnlineCycle(machine.kinematics, plant, fb)
+    cyc = OnlineCycle(machine.kinematics, plant, fb, command_limits=machine.command_limits)
     out = {
         name: np.empty((n, N_AXES))
         for name in ("position", "velocity", "current", "applied", "correction")
@@ -163,9 +191,16 @@ def run_online(
     tori = np.empty(n)
     iters = np.empty(n, dtype=np.int64)
     limited = np.empty(n, dtype=bool)
+    over = np.empty(n, dtype=bool)
+    counted = np.empty(n, dtype=np.int64)
+    fault_cycle = -1
     est = cyc.estimate
     for k, (u, ref) in enumerate(zip(u_r.tolist(), pose_ref.tolist(), strict=True)):
-        cyc.run(u, ref, feedback)
+        cyc.run(u, ref, feedback, None if offsets is None else offsets[k])
+        over[k] = cyc.over_limit
+        counted[k] = cyc.limit_cycles
+        if fault_cycle < 0 and plant.faulted:
+            fault_cycle = k
         out["position"][k] = cyc.position
         out["velocity"][k] = cyc.velocity
         out["current"][k] = cyc.current
@@ -176,7 +211,16 @@ def run_online(
         iters[k] = int(est[2])
         limited[k] = fb.limited
     return OnlineTrace(
-        ttp_error_m=ttp, tori_error_rad=tori, iterations=iters, limited=limited, **out
+        ttp_error_m=ttp,
+        tori_error_rad=tori,
+        iterations=iters,
+        limited=limited,
+        over_limit=over,
+        command_limit_cycles=counted,
+        fault_cycle=fault_cycle,
+        fault_axis=plant.fault_axis,
+        fault_text=plant.fault_text(),
+        **out,
     )
 
 

@@ -26,7 +26,7 @@ from shared.ads_contract import (
     symbol,
 )
 from shared.contour import IncrementalContourEstimator
-from shared.feedback import ContourFeedback
+from shared.feedback import CommandLimiter, ContourFeedback
 from shared.machine import Machine, PlantSpec
 
 U64 = np.dtype("<u8")
@@ -181,7 +181,9 @@ def offline_run(
     kin = machine.kinematics
     est = IncrementalContourEstimator(capacity)
     fb = ContourFeedback(kin, params.k_ce, params.du_max)
+    limiter = CommandLimiter(machine.command_limits, machine.cycle_time_s)
     u_r = records["fAxisPrecomp"].tolist()
+    offsets = records["fTorqueOffset"].tolist()
     refs = np.hstack([records["fTipRef"], records["fOriRef"]]).tolist()
     plant.reset(records["fAxisPrecomp"][0])
     n = len(records)
@@ -193,6 +195,7 @@ def offline_run(
     sensed, pose, foot = [0.0] * 5, [0.0] * 6, [0.0] * 6
     du, u = [0.0] * 5, [0.0] * 5
     pos, vel, cur = [0.0] * 5, [0.0] * 5, [0.0] * 5
+    limiter.start(u_r[0])
     for k in range(n):
         plant.sense(sensed)
         kin.forward_into(sensed, pose)
@@ -200,9 +203,12 @@ def offline_run(
         est.estimate(pose, foot)
         if params.feedback:
             fb.correction(sensed, foot, du)
-        for q in range(5):
-            u[q] = u_r[k][q] + du[q]
-        plant.step(u, pos, vel, cur)
+            limiter.apply(u_r[k], du, params.du_max, u)
+            for q in range(5):
+                du[q] = u[q] - u_r[k][q]
+        else:
+            limiter.pass_through(u_r[k], u)
+        plant.step(u, pos, vel, cur, offsets[k])
         out["act"][k] = pos
         out["vel"][k] = vel
         out["cur"][k] = cur

@@ -82,10 +82,10 @@ def test_lookup_is_case_insensitive_and_strips_nul_and_spaces(table: SymbolTable
 @pytest.mark.parametrize(
     ("path", "offset", "size", "type_name"),
     [
-        ("GVL_Twin.aCommands[0]", symbol("GVL_Twin.aCommands").offset, 144, "ST_TwinCommand"),
+        ("GVL_Twin.aCommands[0]", symbol("GVL_Twin.aCommands").offset, 184, "ST_TwinCommand"),
         (
             "GVL_Twin.aCommands[4095].nFlags",
-            symbol("GVL_Twin.aCommands").offset + 4095 * 144 + 136,
+            symbol("GVL_Twin.aCommands").offset + 4095 * 184 + 176,
             4,
             "UDINT",
         ),
@@ -98,7 +98,7 @@ def test_lookup_is_case_insensitive_and_strips_nul_and_spaces(table: SymbolTable
         ("GVL_Twin.stStatus.fAxisAct [ 1 ]", 80 + 8, 8, "LREAL"),
         (
             "gvl_twin.aCommands[7] . fTipRef",
-            symbol("GVL_Twin.aCommands").offset + 7 * 144 + 88,
+            symbol("GVL_Twin.aCommands").offset + 7 * 184 + 88,
             24,
             "ARRAY [0..2] OF LREAL",
         ),

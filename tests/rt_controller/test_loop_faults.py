@@ -4,6 +4,7 @@ controlled hold, and never an exception out of TwinLoop.step."""
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterator
 
 import numpy as np
@@ -181,3 +182,81 @@ def test_internal_error_is_a_fault_not_an_exception(
     rig.client.control(ControlCommand.START)
     rig.run(60)
     assert rig.client.status()["eState"] == TwinState.DONE
+
+
+def test_following_error_faults_the_loop_and_the_others_stop(rig: LoopRig) -> None:
+    records = smooth_circle_records(rig.machine, 600, stop_at_end=False, last=False)
+    records["fAxisPrecomp"][200:, 0] += 0.050  # a 50 mm step the X motor cannot follow
+    rig.client.set_params(Params(feedback=False))
+    rig.client.write_records(records)
+    rig.client.control(ControlCommand.START)
+    rig.run(500)
+    status = rig.client.status()
+    assert status["eState"] == TwinState.FAULT
+    assert status["nLastError"] == LoopError.FOLLOWING_ERROR
+    assert re.fullmatch(rb"X following error \d+\.\d mm > window 20\.0 mm", status["sLastError"])
+    assert status["nJobCycle"] == 201  # the record that tripped was consumed
+    samples = rig.all_samples()
+    assert np.array_equal(samples["nCycle"], np.arange(len(samples)))
+    assert len(samples) > 210  # the controlled stop is sampled until it ends
+    assert np.all(samples["nFlags"][201:] & StatusFlag.HOLD_GENERATED)
+    assert np.all(samples["fMotorCurrent"][200:, 0] == 0.0)  # X drive disabled
+    assert not rig.loop.plant.drive_enabled(0) and rig.loop.plant.drive_enabled(1)
+    # The other axes brake within the limits from the applied motion.
+    jerk = np.diff(samples["fAxisApplied"][:, 1:], 3, axis=0) / rig.machine.cycle_time_s**3
+    assert np.all(np.abs(jerk[200:]) <= rig.machine.limit_array("jerk_max")[1:] * (1 + 1e-6))
+    # RESET clears the error; the next START re-enables the drive (plant reset).
+    rig.client.control(ControlCommand.STOP)
+    rig.run(1)
+    rig.client.control(ControlCommand.RESET)
+    rig.run(1)
+    rig.client.write_records(smooth_circle_records(rig.machine, 50))
+    rig.client.control(ControlCommand.START)
+    rig.run(60)
+    assert rig.client.status()["eState"] == TwinState.DONE
+    assert rig.loop.plant.drive_enabled(0)
+
+
+def test_cycles_beyond_a_command_limit_are_flagged_and_counted(rig: LoopRig) -> None:
+    records = smooth_circle_records(rig.machine, 300)
+    records["fAxisPrecomp"][100:, 0] += 1e-6  # 1 µm step: jerk 125, -250, 125 m/s³
+    rig.client.set_params(Params(feedback=False))
+    rig.client.write_records(records)
+    rig.client.control(ControlCommand.START)
+    rig.run(320)
+    status = rig.client.status()
+    assert status["eState"] == TwinState.DONE
+    assert status["nCmdLimitCycles"] == 3
+    assert status["nFlags"] & StatusFlag.COMMAND_LIMIT
+    samples = rig.all_samples()
+    flagged = np.nonzero(samples["nFlags"] & StatusFlag.COMMAND_LIMIT)[0]
+    assert flagged.tolist() == [100, 101, 102]
+    assert np.array_equal(samples["fAxisApplied"], records["fAxisPrecomp"])
+    # A new run counts from 0.
+    rig.client.write_records(smooth_circle_records(rig.machine, 50))
+    rig.client.control(ControlCommand.START)
+    rig.run(60)
+    assert rig.client.status()["nCmdLimitCycles"] == 0
+
+
+def test_torque_offset_reaches_the_plant_bit_for_bit(rig: LoopRig) -> None:
+    from rt_loop_helpers import assert_bit_equal, offline_run, sample_fields
+
+    records = smooth_circle_records(rig.machine, 400)
+    rng = np.random.default_rng(5)
+    peak = np.array([s.servo.kt * s.drive.current_max_a for s in rig.spec.axes])
+    records["fTorqueOffset"] = rng.normal(0.0, 0.01, (400, 5)) * peak
+    params = Params()
+    rig.client.set_params(params)
+    rig.client.write_records(records)
+    rig.client.control(ControlCommand.START)
+    rig.run(420)
+    assert rig.client.status()["eState"] == TwinState.DONE
+    samples = rig.all_samples()
+    assert len(samples) == 400
+    assert_bit_equal(sample_fields(samples), offline_run(rig.machine, rig.spec, records, params))
+    plain = records.copy()
+    plain["fTorqueOffset"] = 0.0
+    assert not np.array_equal(
+        offline_run(rig.machine, rig.spec, plain, params)["act"], sample_fields(samples)["act"]
+    )

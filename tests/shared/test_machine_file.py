@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -127,3 +128,99 @@ def test_malformed_plant_file(
     with pytest.raises(ConfigError, match=message) as info:
         load_plant(path, paper_machine)
     assert str(path) in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (
+            lambda t: t.replace("current_max_a = 30.0", "current_max_a = -30.0"),
+            r"axes\.X\.drive\.current_max_a: Input should be greater than 0",
+        ),
+        (
+            lambda t: t.replace(
+                "following_error_window_mm = 20.0", "following_error_window = 20.0"
+            ),
+            r"axes\.X\.drive\.following_error_window: unknown key",
+        ),
+        (
+            lambda t: t.replace(
+                "following_error_window_deg = 10.0", "following_error_window_mm = 10"
+            ),
+            r"axes\.A\.drive\.following_error_window_mm: unknown key",
+        ),
+        (
+            lambda t: t.replace("motor_speed_max_rpm = 6000.0", "motor_speed_max_m_per_s = 6.0"),
+            r"axes\.Z: Value error, drive\.motor_speed_max_m_per_s is for a linear motor",
+        ),
+        (
+            lambda t: t.replace(
+                "motor_speed_max_m_per_s = 4.0\nfollowing_error_window_mm = 20.0",
+                "motor_speed_max_m_per_s = 4.0\nmotor_speed_max_rpm = 100.0\n"
+                "following_error_window_mm = 20.0",
+            ),
+            r"axes\.X\.drive: Value error, give motor_speed_max_m_per_s or motor_speed_max_rpm",
+        ),
+        (
+            lambda t: (
+                t + "\n[axes.Y.command_limits]\nvelocity_mm_per_s = 1.0\n"
+                "acceleration_mm_per_s2 = 1.0\njerk_mm_per_s3 = 1.0\n"
+            ),
+            r"axes\.Y\.command_limits\.rationale: Field required",
+        ),
+    ],
+)
+def test_malformed_drive_and_command_limit_sections(tmp_path: Path, edit, message) -> None:  # type: ignore[no-untyped-def]
+    path = write(tmp_path, "bad.toml", edit(paper_text()))
+    with pytest.raises(ConfigError, match=message) as info:
+        load_machine(path)
+    assert str(path) in str(info.value)
+
+
+def test_command_limits_section_overrides_the_axis_limits(tmp_path: Path) -> None:
+    text = paper_text() + (
+        "\n[axes.A.command_limits]\nvelocity_deg_per_s = 90.0\nacceleration_deg_per_s2 = 720.0\n"
+        'jerk_deg_per_s3 = 28800.0\nrationale = "the drive takes twice the jerk the NC plans"\n'
+    )
+    machine = load_machine(write(tmp_path, "m.toml", text))
+    assert machine.command_limit_override is not None
+    lim = machine.command_limits
+    assert lim.jerk[Axis.A] == pytest.approx(28800.0 * math.pi / 180.0)
+    assert lim.jerk[Axis.X] == machine.limits[Axis.X].jerk_max
+    assert "A: the drive takes twice" in machine.command_limit_rationale
+    plain = load_machine(write(tmp_path, "p.toml", paper_text()))
+    assert plain.command_limit_override is None
+
+
+def test_machine_without_drive_sections_has_ideal_drives(tmp_path: Path) -> None:
+    text = re.sub(r"\[axes\.[XYZAC]\.drive\]\n(?:[^\[\n][^\n]*\n|\n)*", "", paper_text())
+    machine = load_machine(write(tmp_path, "m.toml", text))
+    assert machine.drive(Axis.X).current_max_a == math.inf
+
+
+def test_plant_file_changes_drive_values_per_axis(tmp_path: Path, paper_machine: Machine) -> None:
+    text = (
+        'name = "p"\n[axes.X.drive]\ncurrent_max_a_factor = 0.5\n'
+        "following_error_window_mm = 5.0\n[axes.C.drive]\nmotor_speed_max_rpm = 60.0\n"
+    )
+    spec = load_plant(write(tmp_path, "plant.toml", text), paper_machine)
+    assert spec.axes[Axis.X].drive.current_max_a == 15.0
+    assert spec.axes[Axis.X].drive.following_error_window == pytest.approx(0.005)
+    assert spec.axes[Axis.C].drive.motor_speed_max == pytest.approx(2 * math.pi)
+    assert spec.axes[Axis.Y].drive == paper_machine.drive(Axis.Y)
+    bad = write(
+        tmp_path,
+        "bad.toml",
+        'name = "p"\n[axes.X.drive]\ncurrent_max_a = 5.0\ncurrent_max_a_factor = 2.0\n',
+    )
+    with pytest.raises(
+        ConfigError, match=r"axes\.X\.drive: Value error, give either current_max_a"
+    ):
+        load_plant(bad, paper_machine)
+    bad = write(
+        tmp_path, "bad2.toml", 'name = "p"\n[axes.A.drive]\nfollowing_error_window_mm = 5.0\n'
+    )
+    with pytest.raises(
+        ConfigError, match=r"axes\.A\.drive\.following_error_window_mm: unknown key"
+    ):
+        load_plant(bad, paper_machine)

@@ -24,7 +24,7 @@ from shared.ads_contract import (
     TwinState,
 )
 from shared.errors import ContourTwinError
-from twin_server.controller.link import ControllerLink
+from twin_server.controller.link import ControllerLink, LinkError
 
 RecordSource = Callable[[int, int], NDArray[Any]]
 """``records(start, stop)`` -> COMMAND_DTYPE records of run cycles start .. stop - 1."""
@@ -175,31 +175,37 @@ def stream_run(
                 raise RunError(f"link to the controller lost: {exc}") from exc
             time.sleep(options.poll_s / 2)
             continue
-        # Samples first, so nothing received is lost if a later step fails.
-        available = sample_write - sample_cursor
-        if available > SAMPLE_CAPACITY:
-            lost = available - SAMPLE_CAPACITY
-            result.gaps.append((expected_cycle, expected_cycle + lost))
-            sample_cursor += lost
-            expected_cycle += lost
-            available = SAMPLE_CAPACITY
-        while available > 0:
-            k = min(available, options.block_cycles)
-            block = link.read_samples(sample_cursor, k).copy()
-            first = int(block["nCycle"][0])
-            if first != expected_cycle:
-                result.gaps.append((expected_cycle, first))
-            cyc = block["nCycle"].astype(np.int64)
-            if k > 1 and np.any(np.diff(cyc) != 1):
-                raise RunError(
-                    f"samples from cycle {first}: non-contiguous cycle indices in one block"
-                )
-            on_samples(first, block)
-            expected_cycle = int(cyc[-1]) + 1
-            result.cycles_received += k
-            sample_cursor += k
-            available -= k
-            link.ack_samples(sample_cursor)
+        try:
+            # Samples first, so nothing received is lost if a later step fails.
+            available = sample_write - sample_cursor
+            if available > SAMPLE_CAPACITY:
+                lost = available - SAMPLE_CAPACITY
+                result.gaps.append((expected_cycle, expected_cycle + lost))
+                sample_cursor += lost
+                expected_cycle += lost
+                available = SAMPLE_CAPACITY
+            while available > 0:
+                k = min(available, options.block_cycles)
+                block = link.read_samples(sample_cursor, k).copy()
+                first = int(block["nCycle"][0])
+                if first != expected_cycle:
+                    result.gaps.append((expected_cycle, first))
+                cyc = block["nCycle"].astype(np.int64)
+                if k > 1 and np.any(np.diff(cyc) != 1):
+                    raise RunError(
+                        f"samples from cycle {first}: non-contiguous cycle indices in one block"
+                    )
+                on_samples(first, block)
+                expected_cycle = int(cyc[-1]) + 1
+                result.cycles_received += k
+                sample_cursor += k
+                available -= k
+                link.ack_samples(sample_cursor)
+        except LinkError:
+            # The controller stopped answering between two calls: the next poll decides
+            # whether the link is lost (after link_timeout_s) or was a hiccup.
+            time.sleep(options.poll_s / 2)
+            continue
         state = int(status["eState"])
         result.overruns = int(status["nOverruns"])
         result.underruns = int(status["nUnderruns"])
@@ -224,7 +230,11 @@ def stream_run(
             why = StatusFlag(result.flags & (StatusFlag.UNDERRUN | StatusFlag.WATCHDOG))
             raise RunError(f"controller went into a controlled hold ({why!r}) mid-run")
         else:
-            feed(read_index)
+            try:
+                feed(read_index)
+            except LinkError:
+                time.sleep(options.poll_s / 2)
+                continue
         time.sleep(options.poll_s)
     result.final_state = state
     result.cycles_sent = sent
