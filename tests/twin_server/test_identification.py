@@ -154,6 +154,8 @@ def test_drive_gain_check_flags_a_wrong_machine_file(
     gains = {g.name: g for g in ident.axes[Axis.X].gains}
     assert gains["kv"].status == "differs"
     assert gains["kv"].estimate == pytest.approx(1.1 * damped_machine.servo[Axis.X].kv, rel=0.01)
+    # ... and the model uses the identified gain (test_identification_gains.py has more).
+    assert ident.model.servo[Axis.X].kv == gains["kv"].estimate
     assert {g.name: g.status for g in ident.axes[Axis.Y].gains} == {
         "kp": "agrees",
         "kv": "agrees",
@@ -161,7 +163,7 @@ def test_drive_gain_check_flags_a_wrong_machine_file(
     }
 
 
-def test_model_uses_file_gains_and_round_trips(
+def test_model_keeps_file_gains_that_agree_and_round_trips(
     damped_machine: Machine, noisy_plant: PlantSpec, s_curve: Interpolation
 ) -> None:
     ident = identify(damped_machine, [run_on(noisy_plant.build(0.002), damped_machine, s_curve)])
