@@ -137,8 +137,22 @@ class LimitUsage:
             for kind in KINDS
         }
         doc["max_ratio"] = round(self.max_ratio, 4)
+        doc["within"] = self.within
         doc["cycles_over"] = self.cycles_over
         return doc
+
+    @classmethod
+    def from_dict(cls, doc: dict[str, object]) -> LimitUsage:
+        """Inverse of :meth:`to_dict` (ratios as rounded there)."""
+
+        def ratios(kind: str) -> Array:
+            values = doc[kind]
+            assert isinstance(values, dict)
+            return np.array([float(values[a]) for a in AXIS_NAMES])
+
+        cycles = doc.get("cycles_over", 0)
+        assert isinstance(cycles, int)
+        return cls(ratios("velocity"), ratios("acceleration"), ratios("jerk"), cycles)
 
 
 def limit_usage(stream: Array, dt_s: float, limits: CommandLimits) -> LimitUsage:

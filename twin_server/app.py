@@ -22,8 +22,9 @@ from twin_server.api.routers import dashboard, jobs, machines, models, plans, to
 from twin_server.db.engine import check_schema, make_engine, upgrade
 from twin_server.db.models import MachineRow
 from twin_server.history import HistoryWriter, plan_store, sample_store
+from twin_server.planning import PlanService, ToolpathLoader
 from twin_server.repositories.toolpaths import SqlToolpathRepository
-from twin_server.services.jobs import JobService, PlanService
+from twin_server.services.jobs import JobService
 from twin_server.services.machines import MachineRegistry
 from twin_server.services.models import ImproveService, ModelService
 from twin_server.settings import TwinSettings, load_settings
@@ -88,7 +89,10 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
     )
     sync_machine_rows(engine, settings)
     toolpath_repo = SqlToolpathRepository(engine, settings.max_stored_toolpaths)
-    plan_service = PlanService(engine, registry, toolpath_repo, plan_store(engine))
+    plan_service = PlanService(
+        engine, registry, ToolpathLoader(toolpath_repo), plan_store(engine),
+        max_cycles=settings.max_interpolation_cycles,
+    )  # fmt: skip
     writer = HistoryWriter(sample_store(engine), settings.max_pending_cycles)
     job_service = JobService(
         engine, registry, plan_service, sample_store(engine), writer,
@@ -124,9 +128,8 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
     app.state.api_token = resolve_api_token(settings)
     # Model versions: the promoted one of each machine is what its new plans use from now on.
     app.state.models = ModelService(
-        engine, registry, plan_service, job_service, toolpath_repo, plan_store(engine),
-        sample_store(engine),
-    )  # fmt: skip
+        engine, registry, plan_service, job_service, sample_store(engine)
+    )
     app.state.models.load_promoted()
     app.state.improve = ImproveService(app.state.models)
     install_error_handlers(app)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from collections.abc import Sequence
@@ -12,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.axes import Axis
+from shared.axes import LINEAR_AXES, Axis
 from shared.errors import ContourTwinError
 from shared.machine import Machine
 from shared.machine_file import load_machine, load_plant
@@ -37,6 +38,29 @@ def stability_rows(machine: Machine) -> list[dict[str, object]]:
                 "peak_gain_db": round(rep.peak_gain_db, 2),
                 "velocity_lag_ms": round(rep.velocity_lag_s * 1e3, 3),
                 "max_pole_abs": round(float(np.abs(rep.poles_discrete).max()), 6),
+            }
+        )
+    return rows
+
+
+def drive_rows(machine: Machine) -> list[dict[str, object]]:
+    """Drive limits per axis in display units (A, m/s or rpm, mm or deg), with the following
+    lag at the axis' velocity limit against the window."""
+    rows: list[dict[str, object]] = []
+    for axis, rep in machine.stability().items():
+        drive = machine.drive(axis)
+        linear = axis in LINEAR_AXES
+        unit = 1e3 if linear else 180.0 / math.pi
+        direct = machine.servo[axis].rg == 1.0 and linear
+        speed = drive.motor_speed_max if direct else drive.motor_speed_max * 60.0 / (2 * math.pi)
+        lag = machine.limits[axis].velocity_max * rep.velocity_lag_s * unit
+        rows.append(
+            {
+                "axis": axis.name,
+                "current_max_a": round(drive.current_max_a, 3),
+                "motor_speed_max": f"{speed:g} {'m/s' if direct else 'rpm'}",
+                "fe_window": f"{drive.following_error_window * unit:g} {'mm' if linear else 'deg'}",
+                "lag_at_v_max": f"{lag:.3g} {'mm' if linear else 'deg'}",
             }
         )
     return rows
@@ -70,6 +94,9 @@ def cmd_machine(args: argparse.Namespace) -> int:
         f"tool length {machine.kinematics.tool_length_m * 1e3:g} mm"
     )
     print_table(rows)
+    if machine.drives:
+        print("drives:")
+        print_table(drive_rows(machine))
     return 0
 
 
@@ -81,37 +108,40 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_cases(args: argparse.Namespace) -> int:
-    from twin_server.cases import reductions, run_cases
-    from twin_server.interpolation import interpolate
+    from twin_server.cases import critical_warnings, reductions, run_cases
     from twin_server.simulation import critical_gain
     from twin_server.toolpath import load_toolpath
 
     machine = load_machine(args.machine)
     plant = load_plant(args.plant, machine)
     toolpath = load_toolpath(args.toolpath)
-    interp = interpolate(toolpath.path, machine)
-    pose = np.hstack([interp.tip, interp.orientation])
-    results = run_cases(machine, plant, interp.axes, pose, k_ce=tuple(args.k_ce))
+    results = run_cases(machine, plant, toolpath, k_ce=tuple(args.k_ce))
     rows = [r.to_row() for r in results]
+    warnings = critical_warnings(machine, tuple(args.k_ce))
+    warnings += [f"case {r.case}: " + "; ".join(r.flags) for r in results if r.flags]
     if args.json:
         print(json.dumps(rows))
+        for w in warnings:
+            print(f"warning: {w}", file=sys.stderr)
         return 0
     k_crit = critical_gain(machine)
     print(
-        f"cases on {toolpath.name} ({interp.axes.shape[0]} cycles), machine {machine.name}, "
-        f"plant {plant.name}; critical K_ce per axis "
+        f"cases on {toolpath.name}, machine {machine.name}, plant {plant.name} (rest to rest, "
+        "every cycle evaluated); critical K_ce per axis "
         + ", ".join(f"{a} {k:.3g}" for a, k in zip("XYZAC", k_crit, strict=True))
     )
     tracking = ["case", "k_ce", "ttp_tracking_max_mm", "ttp_tracking_mean_mm"]
     tracking += ["tori_tracking_max_mrad", "tori_tracking_mean_mrad"]
     contour = ["case", "k_ce", "ttp_contour_max_um", "ttp_contour_mean_um"]
-    contour += ["tori_contour_max_mrad", "tori_contour_mean_mrad", "mean_iterations", "oscillating"]
+    contour += ["tori_contour_max_mrad", "tori_contour_mean_mrad", "mean_iterations", "flagged"]
     print("\ntool tracking error (Table 2):")
     print_table([{k: r[k] for k in tracking} for r in rows])
     print("\ntool contour error (Tables 3 and 4):")
     print_table([{k: r[k] for k in contour} for r in rows])
     print("\nreduction against case 1 (%):")
     print_table(reductions(results))
+    for w in warnings:
+        print(f"warning: {w}")
     return 0
 
 

@@ -10,19 +10,22 @@ from numpy.testing import assert_allclose
 
 from shared.contour import contour_errors
 from shared.machine import Machine, PlantSpec
+from shared.machine_file import load_plant
 from twin_server.identification.estimation import RunData, identify
-from twin_server.identification.feed import (
+from twin_server.identification.friction import compensate_with_friction
+from twin_server.interpolation import Interpolation, interpolate
+from twin_server.planning.builder import CompensatedRun, compensate_interpolation
+from twin_server.planning.feed import (
     FeedOptimisationError,
     _ramped,
     optimise_feed,
     retime,
 )
-from twin_server.identification.friction import compensate_with_friction
-from twin_server.interpolation import Interpolation, interpolate
+from twin_server.planning.recipe import CompensationKind, PlanRecipe
 from twin_server.simulation import evaluate, run_online
 from twin_server.toolpath import load_toolpath
 
-TOLERANCE_M = 10e-6
+TOLERANCE_M = 1e-6
 
 
 @pytest.fixture(scope="module")
@@ -70,20 +73,32 @@ def test_retime_keeps_the_path_and_the_limits(s_curve: Interpolation) -> None:
 
 
 def test_feed_lowered_locally_meets_tolerance_predicted_and_measured(
-    damped_machine: Machine, mismatch_plant: PlantSpec, s_curve: Interpolation, identified: Machine
-) -> None:
-    pose = np.hstack([s_curve.tip, s_curve.orientation])
-    before = compensate_with_friction(identified, s_curve.axes, pose)
-    assert measured_ttp(damped_machine, mismatch_plant, s_curve, before.u_r) > TOLERANCE_M
+    damped_machine: Machine, s_curve: Interpolation, repo_root
+) -> None:  # type: ignore[no-untyped-def]
+    """With a recipe whose error grows with the feed (the closed-form MPCC, no friction, on a
+    plant equal to the model) the feed drops where the tolerance would be exceeded."""
+    plant = load_plant(repo_root / "plants" / "exact.toml", damped_machine)
+    recipe = PlanRecipe(compensation=CompensationKind.MPCC, friction=False)
+    limits = damped_machine.command_limits
 
-    result = optimise_feed(s_curve, identified, TOLERANCE_M)
+    def compensate(it: Interpolation) -> CompensatedRun:
+        return compensate_interpolation(it, damped_machine, recipe, limits)
+
+    before = compensate(s_curve)
+    tr = run_online(damped_machine, plant.build(0.002), before.u_r, before.pose)
+    pose_tip, pose_ori = before.pose[:, :3], before.pose[:, 3:]
+    measured = evaluate(damped_machine, pose_tip, pose_ori, tr.position)[0].ttp_contour_max_m
+    assert measured > TOLERANCE_M
+
+    result = optimise_feed(s_curve, damped_machine, TOLERANCE_M, compensate=compensate)
     report = result.report()
     assert result.met and report["met_in_prediction"]
     assert result.predicted_ttp_max_m <= TOLERANCE_M
     assert result.original_predicted_ttp_max_m > TOLERANCE_M
-    measured = measured_ttp(
-        damped_machine, mismatch_plant, result.interpolation, result.compensation.u_r
-    )
+    run = result.compensation  # padded to rest by the plan pipeline
+    tr = run_online(damped_machine, plant.build(0.002), run.u_r, run.pose)
+    pose_tip, pose_ori = run.pose[:, :3], run.pose[:, 3:]
+    measured = evaluate(damped_machine, pose_tip, pose_ori, tr.position)[0].ttp_contour_max_m
     assert measured <= TOLERANCE_M
     assert 0.0 < result.added_time_s < 0.5 * result.original_duration_s
     assert report["added_time_s"] == pytest.approx(result.added_time_s, abs=1e-4)

@@ -12,13 +12,14 @@ from starlette.datastructures import UploadFile
 from starlette.types import Message
 
 from shared.machine import Machine
+from twin_server.planning import PlanService
 from twin_server.repositories.toolpaths import ToolpathRepository
 from twin_server.services.errors import (
     PayloadTooLargeError,
     UnauthorizedError,
     UnsupportedMediaTypeError,
 )
-from twin_server.services.jobs import JobService, PlanService
+from twin_server.services.jobs import JobService
 from twin_server.services.machines import MachineRegistry
 from twin_server.services.models import ImproveService, ModelService
 from twin_server.services.toolpaths import ToolpathService

@@ -16,12 +16,12 @@ from twin_server.controller.link import LinkError
 from twin_server.history import HistoryError
 from twin_server.repositories.toolpaths import StorageFullError
 from twin_server.services.errors import (
+    ConflictError,
     NotFoundError,
     PayloadTooLargeError,
     UnauthorizedError,
     UnsupportedMediaTypeError,
 )
-from twin_server.services.jobs import ConflictError
 from twin_server.toolpath.nurbs import ToolpathError
 
 # First match wins: specific errors before the ContourTwinError root.

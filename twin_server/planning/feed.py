@@ -7,16 +7,18 @@ evaluated on the toolpath at the NURBS parameter the original schedule had at τ
 through the per-cycle parameters). Velocities scale by λ, accelerations by about λ², jerks by
 about λ³, plus terms in dλ/dτ that the raised-cosine ramps keep small; the re-timed path is
 checked against every axis and tool-tip limit, and the ramps are lengthened where it breaks one.
-Each round predicts the contour error with the twin's model (friction-aware pre-compensation,
-:mod:`twin_server.identification.friction`), lowers λ where the prediction exceeds
-``target_fraction`` of the tolerance, and repeats.
+Each round compensates and predicts the re-timed path with the plan's own recipe (the
+``compensate`` callable of the plan pipeline, :mod:`twin_server.planning.builder`), maps each
+predicted cycle's contour error back to the original cycle of its foot point, lowers λ where the
+prediction exceeds ``target_fraction`` of the tolerance, and repeats.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,18 +26,14 @@ from scipy.interpolate import CubicSpline
 from scipy.ndimage import minimum_filter1d
 
 from shared.axes import Axis
-from shared.contour import contour_errors
 from shared.errors import ContourTwinError
 from shared.machine import Machine
 from shared.units import MM_PER_M, UM_PER_M
-from twin_server.compensation.mpcc import MpccSettings
-from twin_server.identification.friction import (
-    FrictionCompensation,
-    FrictionSettings,
-    compensate_with_friction,
-)
 from twin_server.interpolation import Interpolation
 from twin_server.interpolation.schedule import pose_many
+
+if TYPE_CHECKING:
+    from twin_server.planning.builder import CompensatedRun
 
 Array = NDArray[np.float64]
 
@@ -86,8 +84,8 @@ class FeedResult:
     ----------
     interpolation : Interpolation
         The re-timed path (arrays ``(n', ...)``).
-    compensation : FrictionCompensation
-        Its pre-compensated commands and the twin's predicted run.
+    compensation : CompensatedRun
+        Its padded, compensated run and the twin's prediction.
     factor : ndarray, shape (n,)
         Feed factor λ per cycle of the original schedule.
     predicted_ttp_max_m, predicted_ttp_mean_m : float
@@ -106,7 +104,7 @@ class FeedResult:
     """
 
     interpolation: Interpolation
-    compensation: FrictionCompensation
+    compensation: CompensatedRun
     factor: Array
     predicted_ttp_max_m: float
     predicted_ttp_mean_m: float
@@ -222,9 +220,8 @@ def optimise_feed(
     model: Machine,
     tolerance_m: float,
     *,
+    compensate: Callable[[Interpolation], CompensatedRun] | None = None,
     settings: FeedSettings | None = None,
-    mpcc_settings: MpccSettings | None = None,
-    friction_settings: FrictionSettings | None = None,
 ) -> FeedResult:
     """Lower the feed locally until the twin predicts a TTP contour error within tolerance.
 
@@ -236,10 +233,22 @@ def optimise_feed(
         The twin's model (an identified version, for predictions that hold on the machine).
     tolerance_m : float
         Largest allowed tool-tip contour error, m.
+    compensate : callable, optional
+        Pads, compensates and predicts one interpolation (the plan's recipe); default: the
+        default recipe (constrained, friction compensated) with the model's command limits.
     """
     if not (math.isfinite(tolerance_m) and tolerance_m > 0):
         raise FeedOptimisationError(f"tolerance: expected a length > 0, got {tolerance_m!r}")
     opts = settings if settings is not None else FeedSettings()
+    if compensate is None:
+        from twin_server.planning.builder import compensate_interpolation
+        from twin_server.planning.recipe import PlanRecipe
+
+        recipe, limits = PlanRecipe(), model.command_limits
+
+        def compensate(it: Interpolation) -> CompensatedRun:
+            return compensate_interpolation(it, model, recipe, limits)
+
     dt = interp.dt_s
     n = interp.cycles
     hold = max(1, round(opts.hold_s / dt))
@@ -258,21 +267,20 @@ def optimise_feed(
             ramp_now *= 2
             factor = _ramped(core, ramp_now)
             timed = retime(interp, factor)
-        pose = np.hstack([timed.tip, timed.orientation])
-        comp = compensate_with_friction(
-            model, timed.axes, pose, mpcc_settings=mpcc_settings, settings=friction_settings
-        )
-        tips, oris = model.kinematics.forward_many(comp.predicted.position)
-        eps = contour_errors(timed.tip, timed.orientation, tips, oris).ttp_error_m
+        comp = compensate(timed)
+        ce = comp.contour(model)
+        eps = ce.ttp_error_m
         worst = float(eps.max())
         if original is None:
             original = worst
         if worst <= target or rounds >= opts.max_rounds or float(core.min()) <= opts.min_factor:
             break
-        # Map the new cycles' errors back to the original cycles they came from.
+        # Map each predicted cycle's error to the re-timed cycle of its foot point (the padded
+        # run's lead-in shifted out), then to the original cycle that one came from.
         tau = np.rint(_new_tau(factor)).astype(np.int64)
+        timed_cycle = np.clip(ce.segment - comp.lead_in, 0, tau.size - 1)
         excess = np.zeros(n)
-        np.maximum.at(excess, tau, eps / target)
+        np.maximum.at(excess, tau[timed_cycle], eps / target)
         need = np.ones(n)
         bad = excess > 1.0
         need[bad] = excess[bad] ** (-1.0 / opts.exponent)

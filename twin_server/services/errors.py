@@ -19,3 +19,8 @@ class UnsupportedMediaTypeError(ContourTwinError, ValueError):
 
 class UnauthorizedError(ContourTwinError, PermissionError):
     """A state-changing request without the API token (required beyond loopback)."""
+
+
+class ConflictError(ContourTwinError, RuntimeError):
+    """The request conflicts with the resource's state: a busy machine, a plan not yet done
+    (HTTP 409)."""

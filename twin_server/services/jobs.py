@@ -12,7 +12,6 @@ import logging
 import threading
 import time
 import uuid
-from collections import OrderedDict
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -23,25 +22,22 @@ from sqlalchemy import Engine, select, update
 from sqlalchemy.orm import Session
 
 from shared.ads_contract import COMMAND_DTYPE, SAMPLE_CAPACITY, SAMPLE_DTYPE
+from shared.command_limits import CommandLimitError, limit_usage
 from shared.errors import ContourTwinError
 from shared.units import MRAD_PER_RAD, UM_PER_M
 from twin_server.cases import DU_MAX_PAPER
 from twin_server.controller.link import ControllerLink
-from twin_server.db.models import JobRow, PlanRow
+from twin_server.db.models import JobRow
 from twin_server.history import BlockStore, HistoryWriter
-from twin_server.jobs.plan import CompensationMode, Plan, build_plan
 from twin_server.jobs.runner import RunCancelledError, RunError, StreamOptions, stream_run
-from twin_server.repositories.toolpaths import ToolpathRepository
-from twin_server.services.errors import NotFoundError
+from twin_server.planning import CompensationMode, Plan, PlanRecipe, PlanService
+from twin_server.services.errors import ConflictError, NotFoundError
 from twin_server.services.machines import MachineRegistry
-from twin_server.simulation import RunMetrics, evaluate
-from twin_server.toolpath.schema import ToolpathDocument, toolpath_from_document
+from twin_server.simulation import evaluate
 
 log = logging.getLogger(__name__)
 
 TERMINAL_STATES = ("done", "failed", "cancelled")
-PLAN_BLOCK_CYCLES = 4096
-PLAN_CACHE_SIZE = 8
 PROGRESS_WRITE_S = 0.5
 FINAL_FLUSH_TIMEOUT_S = 30.0
 DEFAULT_K_CE = 0.25
@@ -50,201 +46,12 @@ STREAM_ADS_TIMEOUT_MS = 200
 fail its job within a second (the runner gives up after StreamOptions.link_timeout_s)."""
 
 
-class ConflictError(ContourTwinError, RuntimeError):
-    """The machine already runs a job (HTTP 409)."""
-
-
 def _now() -> datetime:
     return datetime.now(UTC)
 
 
 def _iso(dt: datetime | None) -> str | None:
     return None if dt is None else dt.astimezone(UTC).isoformat()
-
-
-def metrics_from_dict(d: dict[str, Any]) -> RunMetrics:
-    return RunMetrics(**d)
-
-
-# ---------------------------------------------------------------------------- plans
-class PlanService:
-    """Plans: interpolation + optional MPCC for a toolpath on a machine, built in the background.
-
-    Plans live in the ``plans`` table (options, state, progress, predicted figures) and their
-    command records in ``plan_blocks``; recently used ones are also cached in memory.
-    """
-
-    def __init__(
-        self,
-        engine: Engine,
-        registry: MachineRegistry,
-        toolpaths: ToolpathRepository,
-        store: BlockStore,
-    ) -> None:
-        self._engine = engine
-        self._registry = registry
-        self._toolpaths = toolpaths
-        self._store = store
-        self._cache: OrderedDict[str, Plan] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def _toolpath_document(self, toolpath_id: str) -> ToolpathDocument:
-        record = self._toolpaths.get(toolpath_id)
-        if record is None:
-            raise NotFoundError(f"no toolpath {toolpath_id!r}")
-        return ToolpathDocument.model_validate(record["toolpath"])
-
-    def create(
-        self,
-        toolpath_id: str,
-        machine_id: str,
-        mpcc: bool,
-        k_ce: float | None = None,
-        *,
-        background: bool = True,
-    ) -> str:
-        """Insert a queued plan and build it (in a thread unless ``background`` is False)."""
-        doc = self._toolpath_document(toolpath_id)
-        self._registry.get(machine_id)
-        plan_id = uuid.uuid4().hex
-        with Session(self._engine) as s, s.begin():
-            s.add(
-                PlanRow(
-                    id=plan_id, toolpath_id=toolpath_id, machine_id=machine_id,
-                    options={"mpcc": mpcc, "k_ce": k_ce}, state="queued",
-                )
-            )  # fmt: skip
-        if background:
-            threading.Thread(
-                target=self._build,
-                args=(plan_id, doc, machine_id, mpcc, k_ce),
-                daemon=True,
-                name=f"plan-{plan_id[:8]}",
-            ).start()
-        else:
-            self._build(plan_id, doc, machine_id, mpcc, k_ce)
-        return plan_id
-
-    def _set(self, plan_id: str, **values: Any) -> None:
-        with Session(self._engine) as s, s.begin():
-            s.execute(update(PlanRow).where(PlanRow.id == plan_id).values(**values))
-
-    def _build(
-        self, plan_id: str, doc: ToolpathDocument, machine_id: str, mpcc: bool, k_ce: float | None
-    ) -> None:
-        entry = self._registry.get(machine_id)
-        machine = entry.current_model
-        last = [0.0]
-
-        def progress(pct: float, done: int) -> None:
-            if time.monotonic() - last[0] > PROGRESS_WRITE_S or pct >= 100.0:
-                last[0] = time.monotonic()
-                self._set(plan_id, progress_pct=round(pct, 1), cycles_done=done)
-
-        try:
-            self._set(plan_id, state="planning", model_version_id=entry.model_version_id)
-            toolpath = toolpath_from_document(doc)
-            plan = build_plan(toolpath.path, machine, mpcc=mpcc, progress=progress)
-            blocks = [
-                (start, plan.command_records(start, min(start + PLAN_BLOCK_CYCLES, plan.cycles)))
-                for start in range(0, plan.cycles, PLAN_BLOCK_CYCLES)
-            ]
-            self._store.append_many(plan_id, blocks)
-            result = plan_result(plan, k_ce)
-            self._set(
-                plan_id,
-                state="done",
-                progress_pct=100.0,
-                cycles_done=plan.cycles,
-                cycles_total=plan.cycles,
-                result=result,
-                finished_at=_now(),
-            )
-            self._remember(plan_id, plan)
-        except Exception as exc:  # a plan thread reports every failure in the plan itself
-            log.warning("plan %s failed: %s", plan_id, exc)
-            self._set(
-                plan_id, state="failed", error=f"{type(exc).__name__}: {exc}", finished_at=_now()
-            )
-
-    def _remember(self, plan_id: str, plan: Plan) -> None:
-        with self._lock:
-            self._cache[plan_id] = plan
-            self._cache.move_to_end(plan_id)
-            while len(self._cache) > PLAN_CACHE_SIZE:
-                self._cache.popitem(last=False)
-
-    def get(self, plan_id: str) -> dict[str, Any]:
-        with Session(self._engine) as s:
-            row = s.get(PlanRow, plan_id)
-            if row is None:
-                raise NotFoundError(f"no plan {plan_id!r}")
-            return {
-                "id": row.id,
-                "toolpath_id": row.toolpath_id,
-                "machine_id": row.machine_id,
-                "options": row.options,
-                "model_version_id": row.model_version_id,
-                "state": row.state,
-                "progress_pct": row.progress_pct,
-                "cycles_done": row.cycles_done,
-                "cycles_total": row.cycles_total,
-                "result": row.result,
-                "error": row.error,
-                "created_at": _iso(row.created_at),
-                "finished_at": _iso(row.finished_at),
-            }
-
-    def load(self, plan_id: str) -> Plan:
-        """A finished plan (from the cache, else rebuilt from its stored records and result)."""
-        with self._lock:
-            if plan_id in self._cache:
-                self._cache.move_to_end(plan_id)
-                return self._cache[plan_id]
-        info = self.get(plan_id)
-        if info["state"] != "done":
-            raise ConflictError(f"plan {plan_id} is {info['state']}, not done")
-        rec = self._store.query(plan_id)
-        result = info["result"]
-        if rec.shape[0] != result["cycles"]:
-            raise ContourTwinError(
-                f"plan {plan_id}: {rec.shape[0]} stored cycles, expected {result['cycles']}"
-            )
-        machine = self._registry.get(info["machine_id"]).machine
-        pred = result["predicted_si"]
-        plan = Plan(
-            dt_s=machine.cycle_time_s,
-            u_m=np.ascontiguousarray(rec["fAxisCmd"]),
-            u_r=np.ascontiguousarray(rec["fAxisPrecomp"]),
-            pose=np.hstack([rec["fTipRef"], rec["fOriRef"]]),
-            mpcc=bool(result["mpcc"]),
-            predicted_none=metrics_from_dict(pred["none"]),
-            predicted_mpcc=None if pred["mpcc"] is None else metrics_from_dict(pred["mpcc"]),
-            critical_k_ce=tuple(result["critical_k_ce"].values()),
-            summary=result["interpolation"],
-        )
-        self._remember(plan_id, plan)
-        return plan
-
-
-def plan_result(plan: Plan, k_ce: float | None) -> dict[str, Any]:
-    """The plan's JSON result: predicted figures with and without MPCC, critical gains, warnings."""
-    return {
-        "cycles": plan.cycles,
-        "duration_s": round(plan.cycles * plan.dt_s, 4),
-        "mpcc": plan.mpcc,
-        "predicted": {
-            "none": plan.predicted_none.to_row(),
-            "mpcc": None if plan.predicted_mpcc is None else plan.predicted_mpcc.to_row(),
-        },
-        "predicted_si": {
-            "none": plan.predicted_none.as_dict(),
-            "mpcc": None if plan.predicted_mpcc is None else plan.predicted_mpcc.as_dict(),
-        },
-        "critical_k_ce": {a: round(k, 6) for a, k in zip("XYZAC", plan.critical_k_ce, strict=True)},
-        "warnings": plan.warnings(k_ce),
-        "interpolation": plan.summary,
-    }
 
 
 # ---------------------------------------------------------------------------- jobs
@@ -256,6 +63,25 @@ class JobRequest:
     plan_id: str | None = None
     k_ce: float | None = None
     du_max: tuple[float, ...] = DU_MAX_PAPER
+    recipe: PlanRecipe | None = None
+    """The recipe of a plan made for a job by toolpath (None: the mode's default)."""
+    allow_limit_excess: bool = False
+    """Run a plan whose commands exceed the command limits (refused otherwise)."""
+
+
+def limit_refusal(plan_id: str, usage: dict[str, Any]) -> str:
+    """The error text of a job refused because its plan exceeds the command limits."""
+    worst = ", ".join(
+        f"{kind} {axis} {ratio:.3g}x"
+        for kind in ("velocity", "acceleration", "jerk")
+        for axis, ratio in usage[kind].items()
+        if ratio > 1.0 + 1e-6
+    )
+    return (
+        f"plan {plan_id} exceeds the command limits ({worst}; {usage['cycles_over']} cycles): "
+        "the drives would not follow it; plan with the constrained compensation or set "
+        "allow_limit_excess to run it anyway"
+    )
 
 
 class JobService:
@@ -370,9 +196,12 @@ class JobService:
                 )
             if bool(info["options"]["mpcc"]) != req.mode.uses_mpcc:
                 raise ContourTwinError(f"plan {req.plan_id} does not match mode {req.mode.value}")
+            usage = (info["result"] or {}).get("command_limits")
+            if usage is not None and not usage["within"] and not req.allow_limit_excess:
+                raise CommandLimitError(limit_refusal(req.plan_id, usage))
             toolpath_id = info["toolpath_id"]
         else:
-            self._plans._toolpath_document(str(toolpath_id))  # 404 before anything is stored
+            self._plans.toolpaths.toolpath(str(toolpath_id))  # 404 before anything is stored
         k_ce = req.k_ce if req.mode.uses_feedback else None
         if req.mode.uses_feedback and k_ce is None:
             k_ce = DEFAULT_K_CE
@@ -493,14 +322,18 @@ class JobService:
             if req.plan_id is not None:
                 plan_id = req.plan_id
             else:
+                recipe = req.recipe or PlanRecipe.for_mode(req.mode)
                 plan_id = self._plans.create(
-                    str(req.toolpath_id), req.machine_id, req.mode.uses_mpcc, k_ce, background=False
+                    str(req.toolpath_id), req.machine_id, recipe, k_ce=k_ce, background=False
                 )
-                info = self._plans.get(plan_id)
-                if info["state"] != "done":
-                    raise RunError(f"planning failed: {info['error']}")
+            info = self._plans.get(plan_id)
+            if info["state"] != "done":
+                raise RunError(f"planning failed: {info['error']}")
+            usage = info["result"].get("command_limits")
+            if usage is not None and not usage["within"] and not req.allow_limit_excess:
+                raise RunError(limit_refusal(plan_id, usage))
             plan = self._plans.load(plan_id)
-            version = self._plans.get(plan_id)["model_version_id"]
+            version = info["model_version_id"]
             self._set(
                 job_id,
                 plan_id=plan_id,
@@ -624,6 +457,9 @@ class JobService:
             np.asarray(req.du_max),
         )
         predicted = plan.predicted_mpcc if req.mode.uses_mpcc else plan.predicted_none
+        applied = limit_usage(
+            np.ascontiguousarray(rec["fAxisApplied"]), plan.dt_s, machine.command_limits
+        )
         return {
             "measured": measured.to_row(),
             "predicted": None if predicted is None else predicted.to_row(),
@@ -634,6 +470,13 @@ class JobService:
                 "tori_contour_mean_mrad": round(float(rec["fToriError"].mean()) * MRAD_PER_RAD, 5),
                 "mean_iterations": round(float(rec["nIterations"].mean()), 4),
             },
+            "command_limits": {
+                "planned": plan.command_usage.to_dict(),
+                "applied": applied.to_dict(),
+            },
+            "lead_in_cycles": plan.lead_in,
+            "lead_out_cycles": plan.lead_out,
+            "recipe": plan.recipe.to_dict(),
             "cycles": n,
             "overruns": overruns,
             "duration_s": None if duration_s is None else round(duration_s, 3),

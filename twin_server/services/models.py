@@ -9,7 +9,6 @@ and never overwritten. At most one version per machine is promoted; it is loaded
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 import uuid
@@ -23,10 +22,10 @@ from numpy.typing import NDArray
 from sqlalchemy import Engine, func, select, update
 from sqlalchemy.orm import Session
 
+from shared.ads_contract import StatusFlag
 from shared.errors import ContourTwinError
 from shared.machine import Machine
-from shared.units import M_PER_UM
-from twin_server.db.models import JobRow, ModelVersionRow, PlanRow
+from twin_server.db.models import JobRow, ModelVersionRow
 from twin_server.history import BlockStore
 from twin_server.identification.estimation import (
     IdentificationError,
@@ -38,21 +37,18 @@ from twin_server.identification.estimation import (
     servo_to_json,
 )
 from twin_server.identification.learning import LearningSettings, learn
-from twin_server.identification.planning import build_twin_plan
-from twin_server.jobs.plan import CompensationMode
-from twin_server.repositories.toolpaths import ToolpathRepository
-from twin_server.services.errors import NotFoundError
-from twin_server.services.jobs import (
-    PLAN_BLOCK_CYCLES,
-    TERMINAL_STATES,
-    ConflictError,
-    JobRequest,
-    JobService,
+from twin_server.planning import (
+    CompensationMode,
+    LearnedOffset,
+    PlanRecipe,
     PlanService,
-    plan_result,
 )
+from twin_server.planning.builder import align_offset
+from twin_server.planning.service import json_clean
+from twin_server.services.errors import ConflictError, NotFoundError
+from twin_server.services.jobs import TERMINAL_STATES, JobRequest, JobService
 from twin_server.services.machines import MachineRegistry
-from twin_server.toolpath.schema import ToolpathDocument, toolpath_from_document
+from twin_server.toolpath.model import Toolpath
 
 log = logging.getLogger(__name__)
 
@@ -71,21 +67,6 @@ def _now() -> datetime:
     return datetime.now(UTC)
 
 
-def json_clean(value: Any) -> Any:
-    """``value`` with every non-finite float replaced by None (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: json_clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_clean(v) for v in value]
-    if isinstance(value, np.floating):
-        return json_clean(float(value))
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
-
-
 def _servo_document(servo: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     return {row["axis"]: {k: v for k, v in row.items() if k != "axis"} for row in servo}
 
@@ -100,16 +81,12 @@ class ModelService:
         registry: MachineRegistry,
         plans: PlanService,
         jobs: JobService,
-        toolpaths: ToolpathRepository,
-        plan_blocks: BlockStore,
         samples: BlockStore,
     ) -> None:
         self._engine = engine
         self._registry = registry
         self._plans = plans
         self._jobs = jobs
-        self._toolpaths = toolpaths
-        self._plan_blocks = plan_blocks
         self._samples = samples
         self._lock = threading.Lock()
 
@@ -237,8 +214,28 @@ class ModelService:
                 raise IdentificationError(f"job {job_id} ran on machine {info['machine_id']}")
             if info["state"] not in TERMINAL_STATES:
                 raise ConflictError(f"job {job_id} is {info['state']}; wait until it ends")
-            runs.extend(RunData.from_samples(self._samples.query(job_id), source=job_id))
+            records = self._samples.query(job_id)
+            runs.extend(
+                RunData.from_samples(
+                    records, source=job_id, torque_offset=self._applied_offset(info, records)
+                )
+            )
         return runs
+
+    def _applied_offset(self, job: dict[str, Any], records: NDArray[Any]) -> Array | None:
+        """The torque feed-forward each sample's cycle applied: the plan's, except in cycles
+        the controller generated itself (a stop or hold applies none)."""
+        plan_id = job.get("plan_id")
+        if plan_id is None or records.shape[0] == 0:
+            return None
+        plan = self._plans.load(plan_id)
+        if not np.any(plan.torque_offset):
+            return None
+        cycles = np.clip(records["nCycle"].astype(np.int64), 0, plan.cycles - 1)
+        offset = plan.torque_offset[cycles].copy()
+        generated = (records["nFlags"] & int(StatusFlag.HOLD_GENERATED)) != 0
+        offset[generated] = 0.0
+        return offset
 
     def identify(
         self,
@@ -312,12 +309,9 @@ class ModelService:
         return self.get(machine_id, version)
 
     # -- plans with the model's friction
-    def toolpath(self, toolpath_id: str) -> Any:
-        """The stored toolpath's dual-NURBS path (404 if there is none)."""
-        record = self._toolpaths.get(toolpath_id)
-        if record is None:
-            raise NotFoundError(f"no toolpath {toolpath_id!r}")
-        return toolpath_from_document(ToolpathDocument.model_validate(record["toolpath"])).path
+    def toolpath(self, toolpath_id: str) -> Toolpath:
+        """The stored toolpath (404 if there is none)."""
+        return self._plans.toolpaths.toolpath(toolpath_id)
 
     def create_plan(
         self,
@@ -325,69 +319,22 @@ class ModelService:
         toolpath_id: str,
         *,
         k_ce: float | None = None,
-        offset: Array | None = None,
+        offset: LearnedOffset | None = None,
         tolerance_m: float | None = None,
         background: bool = False,
     ) -> str:
         """A plan with the machine's current model including its friction (and optionally a
         learned correction or a feed lowered to a TTP tolerance); returns its id. The plan is
-        an ordinary one: ``GET /plans/{id}`` shows it and a job runs it by ``plan_id``."""
-        entry = self._registry.get(machine_id)
-        path = self.toolpath(toolpath_id)
-        model, version_id = entry.current_model, entry.model_version_id
-        plan_id = uuid.uuid4().hex
-        options: dict[str, Any] = {"mpcc": True, "k_ce": k_ce, "friction": True}
-        options["learning"] = offset is not None
-        if tolerance_m is not None:
-            options["ttp_tolerance_um"] = round(tolerance_m / M_PER_UM, 6)
-        with Session(self._engine) as s, s.begin():
-            s.add(
-                PlanRow(
-                    id=plan_id, toolpath_id=toolpath_id, machine_id=machine_id, options=options,
-                    state="planning", model_version_id=version_id,
-                )
-            )  # fmt: skip
-        args = (plan_id, path, model, k_ce, offset, tolerance_m)
-        if background:
-            threading.Thread(
-                target=self._build, args=args, daemon=True, name=f"plan-{plan_id[:8]}"
-            ).start()
-        else:
-            self._build(*args)
-        return plan_id
-
-    def _set_plan(self, plan_id: str, **values: Any) -> None:
-        with Session(self._engine) as s, s.begin():
-            s.execute(update(PlanRow).where(PlanRow.id == plan_id).values(**values))
-
-    def _build(
-        self,
-        plan_id: str,
-        path: Any,
-        model: Machine,
-        k_ce: float | None,
-        offset: Array | None,
-        tolerance_m: float | None,
-    ) -> None:
-        try:
-            twin = build_twin_plan(path, model, offset=offset, tolerance_m=tolerance_m)
-            plan = twin.plan
-            blocks = [
-                (start, plan.command_records(start, min(start + PLAN_BLOCK_CYCLES, plan.cycles)))
-                for start in range(0, plan.cycles, PLAN_BLOCK_CYCLES)
-            ]
-            self._plan_blocks.append_many(plan_id, blocks)
-            result = plan_result(plan, k_ce)
-            result["twin"] = json_clean(twin.extra)
-            self._set_plan(
-                plan_id, state="done", progress_pct=100.0, cycles_done=plan.cycles,
-                cycles_total=plan.cycles, result=result, finished_at=_now(),
-            )  # fmt: skip
-        except Exception as exc:  # a plan reports every failure in its own record
-            log.warning("plan %s failed: %s", plan_id, exc)
-            self._set_plan(
-                plan_id, state="failed", error=f"{type(exc).__name__}: {exc}", finished_at=_now()
-            )
+        an ordinary one, built by the plan service: ``GET /plans/{id}`` shows it and a job runs
+        it by ``plan_id``."""
+        recipe = PlanRecipe(
+            friction=True,
+            learning=offset is not None,
+            ttp_tolerance_m=tolerance_m,
+        )
+        return self._plans.create(
+            toolpath_id, machine_id, recipe, k_ce=k_ce, offset=offset, background=background
+        )
 
     def plan(self, plan_id: str) -> dict[str, Any]:
         return self._plans.get(plan_id)
@@ -489,7 +436,7 @@ class ImproveService:
         models = self._models
         jobs = models.jobs
         job_ids: list[str] = []
-        offset: Array | None = None
+        offset: LearnedOffset | None = None
         try:
             for run in range(1, req.runs + 1):
                 entry = models.registry.get(req.machine_id)
@@ -533,20 +480,24 @@ class ImproveService:
                     rec = jobs.samples(job["id"], 0, plan.cycles)
                     if rec.shape[0] != plan.cycles:
                         raise ContourTwinError(f"run {run}: samples missing, cannot learn")
+                    previous = None
+                    if offset is not None:
+                        previous = align_offset(offset, plan.lead_in, plan.cycles)
                     learned = learn(
-                        offset,
-                        plan.u_m,
+                        previous,
+                        plan.target,
                         np.ascontiguousarray(rec["fAxisAct"]),
                         plan.dt_s,
                         LearningSettings(),
                     )
+                    learned_lead_in = plan.lead_in
                 new = models.identify(req.machine_id, job_ids=list(job_ids), promote=True)
                 if learned is not None:
                     # Per axis: a correction learned with one model does not fit another.
                     now = models.registry.get(req.machine_id).current_model
                     changed = model_change(run_model, now) > LEARNING_MODEL_CHANGE
                     learned[:, changed] = 0.0
-                    offset = None if changed.all() else learned
+                    offset = None if changed.all() else LearnedOffset(learned, learned_lead_in)
                 self._append(
                     session_id,
                     "versions",

@@ -20,7 +20,7 @@ from shared.contour import contour_errors
 from shared.errors import ContourTwinError
 from shared.units import DEG_PER_RAD, MM_PER_M, MRAD_PER_RAD, UM_PER_M
 from twin_server.api.deps import JobsDep, MachinesDep, PlansDep, SettingsDep, WriteAccess
-from twin_server.jobs.plan import CompensationMode
+from twin_server.planning import CompensationMode
 from twin_server.services.jobs import JobRequest
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
@@ -38,6 +38,11 @@ class JobCreate(BaseModel):
     plan_id: str | None = None
     mode: CompensationMode = CompensationMode.MPCC
     k_ce: Annotated[float | None, Field(ge=0, le=100)] = None
+    allow_limit_excess: bool = Field(
+        False,
+        description="run a plan whose commands exceed the machine's command limits "
+        "(refused otherwise: the drives would not follow it)",
+    )
 
 
 class SampleFormat(StrEnum):
@@ -55,7 +60,7 @@ def create_job(body: JobCreate, jobs: JobsDep) -> dict[str, Any]:
     return jobs.create(
         JobRequest(
             machine_id=body.machine_id, mode=body.mode, toolpath_id=body.toolpath_id,
-            plan_id=body.plan_id, k_ce=body.k_ce,
+            plan_id=body.plan_id, k_ce=body.k_ce, allow_limit_excess=body.allow_limit_excess,
         )
     )  # fmt: skip
 

@@ -11,7 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.units import M_PER_UM
 from twin_server.api.deps import ImproveDep, ModelsDep, WriteAccess
-from twin_server.jobs.plan import CompensationMode
+from twin_server.planning import CompensationMode
 from twin_server.services.models import IMPROVE_MAX_RUNS, ImproveRequest
 
 router = APIRouter(prefix="/machines", tags=["models"])

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from shared.ads_contract import COMMAND_DTYPE
 from shared.errors import ContourTwinError
 from twin_server.api.deps import PlansDep, SettingsDep, WriteAccess
+from twin_server.planning import CompensationKind, PlanRecipe
 
 router = APIRouter(tags=["plans"])
 
@@ -23,8 +24,22 @@ class PlanCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     machine_id: str
-    mpcc: bool = True
+    mpcc: bool = Field(True, description="pre-compensate (false: the interpolated commands)")
+    compensation: CompensationKind | None = Field(
+        None,
+        description="constrained (default with mpcc: the command limits as constraints), "
+        "mpcc (the paper's unconstrained closed form, for comparison) or none",
+    )
+    friction: bool = Field(True, description="compensate the model's Coulomb friction")
     k_ce: Annotated[float | None, Field(ge=0, le=100)] = None
+
+    def recipe(self) -> PlanRecipe:
+        kind = self.compensation
+        if kind is None:
+            kind = CompensationKind.CONSTRAINED if self.mpcc else CompensationKind.NONE
+        elif (kind is CompensationKind.NONE) == self.mpcc:
+            raise ContourTwinError(f"compensation {kind.value} contradicts mpcc {self.mpcc}")
+        return PlanRecipe(compensation=kind, friction=self.friction and kind.value != "none")
 
 
 @router.post(
@@ -34,7 +49,7 @@ class PlanCreate(BaseModel):
     summary="Plan a toolpath (background job)",
 )
 def create_plan(toolpath_id: str, body: PlanCreate, plans: PlansDep) -> dict[str, Any]:
-    plan_id = plans.create(toolpath_id, body.machine_id, body.mpcc, body.k_ce)
+    plan_id = plans.create(toolpath_id, body.machine_id, body.recipe(), k_ce=body.k_ce)
     return plans.get(plan_id)
 
 

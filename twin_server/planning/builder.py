@@ -1,0 +1,384 @@
+"""The one plan pipeline: toolpath + model + recipe -> a :class:`Plan` (commands, prediction,
+limit usage), rest to rest.
+
+Stages, the same for every recipe:
+
+1. interpolate the toolpath with its own limits (:func:`interpolate_toolpath`), and for a feed
+   recipe re-time it where the twin predicts the tolerance is exceeded (:mod:`.feed`);
+2. pad the run with standstill: ``lead_in`` copies of the start before and ``lead_out`` copies of
+   the end after, so that the job starts at rest at the interpolated start pose, whatever
+   offset the compensation wants at the start is reached within the limits at standstill, and
+   the machine has settled at the end pose when the last record has been applied;
+3. compensate (none, the paper's closed-form MPCC, or constrained pre-compensation), with the
+   model's friction if the recipe says so and a learned offset if one is given;
+4. predict the run with the twin's model, evaluate the contour error over every cycle (lead-in
+   and lead-out included), and measure the command stream against the command limits.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.ads_contract import COMMAND_DTYPE, CommandFlag
+from shared.axes import AXIS_NAMES, N_AXES
+from shared.command_limits import CommandLimits, LimitUsage, limit_usage
+from shared.contour import ContourErrors, contour_errors
+from shared.machine import Machine
+from shared.validate import as_float_array
+from twin_server.compensation.constrained import compensate_constrained
+from twin_server.compensation.constrained import lead_cycles as constrained_lead_cycles
+from twin_server.compensation.mpcc import Mpcc, MpccSettings
+from twin_server.identification.friction import compensate_with_friction
+from twin_server.interpolation import Interpolation
+from twin_server.planning.recipe import CompensationKind, PlanRecipe, RecipeError
+from twin_server.services.interpolation import interpolate_toolpath
+from twin_server.simulation import RunMetrics, critical_gain, evaluate
+from twin_server.toolpath.model import Toolpath
+
+Array = NDArray[np.float64]
+Progress = Callable[[float, int], None]
+
+CRITICAL_GAIN_SAFETY = 0.5
+"""A requested K_ce above this fraction of the smallest critical gain draws a warning."""
+
+SETTLE_TOLERANCE = 1e-3
+"""The lead-out lasts until every axis' step response stays within this fraction of the step:
+the following error left at the end of a path (a small fraction of a step) then is far below
+the encoder resolution."""
+SETTLE_HORIZON_CYCLES = 5000
+LEAD_ROUND_CYCLES = 25
+"""Lead lengths are rounded up to a multiple of this (50 ms), so that a slightly different
+identified model gives the same plan length and a learned offset still fits."""
+MPCC_LEAD_IN_EXTRA_CYCLES = 1
+"""The closed-form MPCC needs a standstill preview of its horizon (plus one) before the path:
+its first increment is then zero and ``u_r(0) = u_m(0)``."""
+
+
+def _round_up(cycles: int) -> int:
+    return -(-cycles // LEAD_ROUND_CYCLES) * LEAD_ROUND_CYCLES
+
+
+def settle_cycles(model: Machine, tolerance: float = SETTLE_TOLERANCE) -> int:
+    """Cycles after which every axis' step response (ZOH model) stays within ``tolerance``."""
+    worst = 1
+    for d in model.discrete_servos():
+        if float(np.abs(np.linalg.eigvals(d.a)).max()) >= 1.0:
+            raise RecipeError(f"model {model.name}: a servo axis is not stable")
+        x = np.zeros(3)
+        last_out = 0
+        for k in range(SETTLE_HORIZON_CYCLES):
+            x = d.a @ x + d.b
+            if abs(float(d.c @ x) - 1.0) > tolerance:
+                last_out = k + 1
+        worst = max(worst, last_out + 1)
+    return worst
+
+
+def pad_rest(x: Array, lead_in: int, lead_out: int) -> Array:
+    """``x (n, d)`` with ``lead_in`` copies of its first and ``lead_out`` of its last row."""
+    return np.concatenate(
+        [np.repeat(x[:1], lead_in, axis=0), x, np.repeat(x[-1:], lead_out, axis=0)]
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class CompensatedRun:
+    """One interpolation, padded to rest and compensated; arrays ``(n, ...)`` of the padded run.
+
+    Attributes
+    ----------
+    u_m : interpolated axis commands, padded (m, rad).
+    pose : reference tool poses (tip m, unit orientation), padded.
+    u_r : the commands sent to the controller.
+    torque_offset : per-axis drive torque feed-forward (N or N m), zero without one.
+    target : what the compensation makes the model's axes follow (``u_m``, or ``u_m`` delayed
+        by a common number of cycles for the constrained kind); learning compares runs to it.
+    predicted : axis positions of the twin's model on ``u_r`` (with friction if the recipe has
+        it), encoder readings at the start of each cycle.
+    lead_in, lead_out : standstill cycles before and after the interpolated path.
+    info : JSON-able facts of the compensation (iterations, solve time, delay).
+    """
+
+    u_m: Array
+    pose: Array
+    u_r: Array
+    torque_offset: Array
+    target: Array
+    predicted: Array
+    lead_in: int
+    lead_out: int
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def cycles(self) -> int:
+        return int(self.u_m.shape[0])
+
+    def contour(self, model: Machine) -> ContourErrors:
+        """The predicted contour errors of every cycle against the padded reference."""
+        tips, oris = model.kinematics.forward_many(self.predicted)
+        return contour_errors(self.pose[:, :3], self.pose[:, 3:], tips, oris)
+
+
+def lead_cycles(model: Machine, recipe: PlanRecipe, limits: CommandLimits) -> tuple[int, int]:
+    """Standstill cycles before and after the path that ``recipe`` needs on ``model``."""
+    lead_in = 0
+    lead_out = settle_cycles(model)
+    if recipe.compensation is CompensationKind.MPCC:
+        lead_in = MpccSettings().horizon + MPCC_LEAD_IN_EXTRA_CYCLES
+    elif recipe.compensation is CompensationKind.CONSTRAINED:
+        c_in, c_out = constrained_lead_cycles(model, limits)
+        lead_in = max(lead_in, c_in)
+        lead_out = max(lead_out, c_out)
+    return _round_up(lead_in) if lead_in else 0, _round_up(lead_out)
+
+
+def _simulate(model: Machine, friction: bool, u_r: Array) -> Array:
+    return model.model_plant(friction=friction).simulate(u_r).position
+
+
+def compensate_interpolation(
+    interp: Interpolation,
+    model: Machine,
+    recipe: PlanRecipe,
+    limits: CommandLimits,
+    *,
+    offset: Array | None = None,
+    lead: tuple[int, int] | None = None,
+) -> CompensatedRun:
+    """Stages 2-3 of the pipeline for one interpolation: pad to rest, compensate, predict.
+
+    ``offset (n, 5)`` is a learned correction of the reference on the cycles of the padded run
+    (see :func:`align_offset`); ``lead`` overrides :func:`lead_cycles`.
+    """
+    lead_in, lead_out = lead if lead is not None else lead_cycles(model, recipe, limits)
+    u_m = pad_rest(interp.axes, lead_in, lead_out)
+    pose = pad_rest(np.hstack([interp.tip, interp.orientation]), lead_in, lead_out)
+    n = u_m.shape[0]
+    if offset is not None:
+        offset = as_float_array("offset", offset, (n, N_AXES))
+    zeros = np.zeros_like(u_m)
+    kind = recipe.compensation
+    info: dict[str, Any] = {}
+    if kind is CompensationKind.NONE:
+        u_r, torque, target = u_m, zeros, u_m
+        predicted = _simulate(model, recipe.friction, u_m)
+    elif kind is CompensationKind.MPCC:
+        target = u_m if offset is None else u_m + offset
+        if recipe.friction:
+            comp = compensate_with_friction(model, u_m, pose, offset=offset)
+            u_r, predicted = comp.u_r, comp.predicted.position
+            info.update(friction_iterations=comp.iterations, friction_converged=comp.converged)
+        else:
+            ref_pose = pose
+            if offset is not None:
+                tips, oris = model.kinematics.forward_many(target)
+                ref_pose = np.hstack([tips, oris])
+            u_r = Mpcc(model).compensate(target, ref_pose)
+            predicted = _simulate(model, False, u_r)
+        torque = zeros
+    else:
+        con = compensate_constrained(
+            model, u_m, pose, limits, friction=recipe.friction, offset=offset
+        )
+        u_r, torque, predicted = con.u_r, con.torque_offset, con.predicted.position
+        target = u_m if offset is None else u_m + offset
+        info.update(
+            solve_s=round(float(con.solve_s), 4),
+            qp_solves=con.qp_solves,
+            qp_iterations=con.qp_iterations,
+            converged=con.converged,
+            status=con.status,
+        )
+    return CompensatedRun(
+        u_m=u_m, pose=pose, u_r=u_r, torque_offset=torque, target=target, predicted=predicted,
+        lead_in=lead_in, lead_out=lead_out, info=info,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True, eq=False)
+class LearnedOffset:
+    """A learned correction of the reference ``values (n, 5)`` on the cycles of the plan it was
+    learned from, whose lead-in was ``lead_in`` cycles."""
+
+    values: Array
+    lead_in: int
+
+
+def align_offset(offset: LearnedOffset, lead_in: int, cycles: int) -> Array:
+    """``offset`` re-aligned to a plan of ``cycles`` cycles with ``lead_in``: the interpolated
+    path's cycles stay on each other, the ends are extended with their edge values or cut."""
+    shift = lead_in - offset.lead_in
+    src = offset.values
+    if shift > 0:
+        src = np.concatenate([np.repeat(src[:1], shift, axis=0), src])
+    elif shift < 0:
+        src = src[-shift:]
+    if src.shape[0] < cycles:
+        src = np.concatenate([src, np.repeat(src[-1:], cycles - src.shape[0], axis=0)])
+    return np.ascontiguousarray(src[:cycles])
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """A plan: per-cycle arrays ``(n, ...)`` of the padded run, its recipe, predicted figures
+    and how much of the command limits its commands use."""
+
+    dt_s: float
+    recipe: PlanRecipe
+    u_m: Array
+    u_r: Array
+    torque_offset: Array
+    pose: Array
+    lead_in: int
+    lead_out: int
+    predicted_none: RunMetrics
+    predicted_mpcc: RunMetrics | None
+    """The prediction of the compensated commands (None for an uncompensated recipe)."""
+    critical_k_ce: tuple[float, ...]
+    command_usage: LimitUsage
+    summary: dict[str, Any]
+    """The interpolation's summary (limits used, chord error, feed) of the unpadded path."""
+    extra: dict[str, Any] = field(default_factory=dict)
+    """JSON-able facts of the compensation and the feed (if any)."""
+
+    @property
+    def cycles(self) -> int:
+        return int(self.u_m.shape[0])
+
+    @property
+    def target(self) -> Array:
+        """What the compensation makes the axes follow: ``u_m``, delayed by the compensation's
+        common delay (``extra["delay_cycles"]``) if it has one; learning compares runs to it."""
+        delay = int(self.extra.get("delay_cycles", 0) or 0)
+        if delay <= 0:
+            return self.u_m
+        return np.concatenate([np.repeat(self.u_m[:1], delay, axis=0), self.u_m[:-delay]])
+
+    @property
+    def mpcc(self) -> bool:
+        """Whether the commands are pre-compensated."""
+        return self.recipe.compensates
+
+    def command_records(self, start: int = 0, stop: int | None = None) -> NDArray[Any]:
+        """``COMMAND_DTYPE`` records of cycles ``start .. stop`` (the last one flagged LAST)."""
+        stop = self.cycles if stop is None else stop
+        rec = np.zeros(stop - start, dtype=COMMAND_DTYPE)
+        rec["nCycle"] = np.arange(start, stop)
+        rec["fAxisCmd"] = self.u_m[start:stop]
+        rec["fAxisPrecomp"] = self.u_r[start:stop]
+        rec["fTipRef"] = self.pose[start:stop, :3]
+        rec["fOriRef"] = self.pose[start:stop, 3:]
+        if TORQUE_FIELD in (COMMAND_DTYPE.names or ()):
+            rec[TORQUE_FIELD] = self.torque_offset[start:stop]
+        if stop == self.cycles and stop > start:
+            rec["nFlags"][-1] = int(CommandFlag.LAST)
+        return rec
+
+    def warnings(self, k_ce: float | None) -> list[str]:
+        """The critical-gain warning for a requested K_ce and the command-limit excess."""
+        out: list[str] = []
+        k_min = min(self.critical_k_ce)
+        if k_ce is not None and k_ce > CRITICAL_GAIN_SAFETY * k_min:
+            axis = AXIS_NAMES[int(np.argmin(self.critical_k_ce))]
+            out.append(
+                f"K_ce {k_ce:g} exceeds {CRITICAL_GAIN_SAFETY:g} of the critical gain "
+                f"{k_min:.4g} (axis {axis}): the online feedback may oscillate"
+            )
+        if not self.command_usage.within:
+            worst = ", ".join(self.command_usage.exceeded()[:4])
+            out.append(
+                f"the commands exceed the command limits ({worst}; "
+                f"{self.command_usage.cycles_over} cycles): a job runs this plan only when it "
+                "allows the excess explicitly"
+            )
+        return out
+
+
+TORQUE_FIELD = "fTorqueOffset"
+"""The command record's torque feed-forward member (docs/ads-interface.md)."""
+
+
+def plan_from_run(
+    run: CompensatedRun,
+    model: Machine,
+    recipe: PlanRecipe,
+    limits: CommandLimits,
+    summary: dict[str, Any],
+    extra: dict[str, Any] | None = None,
+) -> Plan:
+    """Stage 4: the predictions and the limit usage of a compensated run, as a :class:`Plan`."""
+    tips, oris = run.pose[:, :3], run.pose[:, 3:]
+    if recipe.compensates:
+        plain = _simulate(model, recipe.friction, run.u_m)
+        pred_none, _ = evaluate(model, tips, oris, plain)
+        pred_comp: RunMetrics | None = evaluate(model, tips, oris, run.predicted)[0]
+    else:
+        pred_none, _ = evaluate(model, tips, oris, run.predicted)
+        pred_comp = None
+    return Plan(
+        dt_s=model.cycle_time_s,
+        recipe=recipe,
+        u_m=run.u_m,
+        u_r=run.u_r,
+        torque_offset=run.torque_offset,
+        pose=run.pose,
+        lead_in=run.lead_in,
+        lead_out=run.lead_out,
+        predicted_none=pred_none,
+        predicted_mpcc=pred_comp,
+        critical_k_ce=critical_gain(model),
+        command_usage=limit_usage(run.u_r, model.cycle_time_s, limits),
+        summary=summary,
+        extra={**run.info, **(extra or {})},
+    )
+
+
+def build_plan(
+    toolpath: Toolpath,
+    model: Machine,
+    recipe: PlanRecipe,
+    *,
+    offset: LearnedOffset | None = None,
+    limits: CommandLimits | None = None,
+    max_cycles: int | None = None,
+    progress: Progress | None = None,
+) -> Plan:
+    """The whole pipeline for one toolpath on ``model`` (module docstring).
+
+    ``offset`` is a learned correction (re-aligned by :func:`align_offset`); ``limits`` default
+    to the model's command limits. ``progress(percent, cycles_done)`` is called between stages.
+    """
+    from twin_server.planning.feed import optimise_feed
+
+    lim = limits if limits is not None else model.command_limits
+    interp = interpolate_toolpath(toolpath, model, max_cycles=max_cycles)
+    summary = interp.summary().to_dict()
+    if progress:
+        progress(10.0, 0)
+    extra: dict[str, Any] = {"learning": offset is not None}
+    if recipe.ttp_tolerance_m is not None:
+        feed = optimise_feed(
+            interp,
+            model,
+            recipe.ttp_tolerance_m,
+            compensate=lambda it: compensate_interpolation(it, model, recipe, lim),
+        )
+        run = feed.compensation
+        extra["feed"] = feed.report()
+    else:
+        lead = lead_cycles(model, recipe, lim)
+        values = None
+        if offset is not None:
+            values = align_offset(offset, lead[0], interp.cycles + lead[0] + lead[1])
+        run = compensate_interpolation(interp, model, recipe, lim, offset=values, lead=lead)
+    if progress:
+        progress(90.0, run.cycles)
+    plan = plan_from_run(run, model, recipe, lim, summary, extra)
+    if progress:
+        progress(100.0, plan.cycles)
+    return plan
