@@ -931,9 +931,7 @@ def identify_axis(
         for k in free:
             evidence[k] = (values[k], std[k])
         weak = [
-            k
-            for k in free
-            if k != "load" and not _determined(k, values[k], std[k], prev[k], opts)
+            k for k in free if k != "load" and not _determined(k, values[k], std[k], prev[k], opts)
         ]
         if not weak:
             break
