@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.axes import AXIS_NAMES, N_AXES
+from shared.command_limits import REST_PAD, rest_differences
 from shared.machine import Machine
 
 if TYPE_CHECKING:
@@ -26,33 +27,16 @@ Array = NDArray[np.float64]
 DEFAULT_SLACK = 1e-3
 """Numerical slack of the pass/fail verdict: a value passes up to ``limit * (1 + slack)``."""
 
-_PAD = 3
+_PAD = REST_PAD
+
+differences_by_column = rest_differences
+"""Column-major finite differences, ``(d, n + 5)``, ``(d, n + 4)``, ``(d, n + 3)``: the one
+definition in :mod:`shared.command_limits`, shared with the command-limit check."""
 
 
 def rest_padded(x: Array) -> Array:
     """``x (n, d)`` with three copies of its first and last row added: the rest before and after."""
     return np.concatenate([np.repeat(x[:1], _PAD, axis=0), x, np.repeat(x[-1:], _PAD, axis=0)])
-
-
-def differences_by_column(x: Array, dt_s: float) -> tuple[Array, Array, Array]:
-    """Like :func:`finite_differences` but column-major: ``(d, n + 5)``, ``(d, n + 4)``, ...
-
-    Reductions along the time axis of these contiguous rows are much faster than along axis 0 of
-    ``(n, d)`` arrays, which is why the checks use this form.
-    """
-    n, d = x.shape
-    p = np.empty((d, n + 2 * _PAD))
-    p[:, _PAD : _PAD + n] = x.T
-    p[:, :_PAD] = x[0][:, None]
-    p[:, _PAD + n :] = x[-1][:, None]
-    v = np.diff(p, axis=1)
-    a = np.diff(v, axis=1)
-    j = np.diff(a, axis=1)
-    if dt_s != 1.0:
-        v *= 1.0 / dt_s
-        a *= 1.0 / dt_s**2
-        j *= 1.0 / dt_s**3
-    return v, a, j
 
 
 def finite_differences(x: Array, dt_s: float) -> tuple[Array, Array, Array]:
