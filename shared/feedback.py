@@ -199,8 +199,8 @@ class CommandLimiter:
             self._d2[q] = 0.0
         self.exceeded = False
 
-    def _record(self, q: int, u: float, r0: float) -> bool:
-        """Shift ``u`` and ``u_r`` into the histories of axis ``q``; True if ``u`` exceeds a
+    def _record(self, q: int, u: float) -> bool:
+        """Shift the applied ``u`` into the history of axis ``q``; True if ``u`` exceeds a
         limit."""
         a1 = self._a1[q]
         a2 = self._a2[q]
@@ -211,9 +211,6 @@ class CommandLimiter:
         self._a3[q] = a2
         self._a2[q] = a1
         self._a1[q] = u
-        self._r3[q] = self._r2[q]
-        self._r2[q] = self._r1[q]
-        self._r1[q] = r0
         return abs(d1) > self._v[q] or abs(d2) > self._a[q] or abs(d3) > self._j[q]
 
     def pass_through(self, u_r: Sequence[float], out: MutableSequence[float]) -> None:
@@ -222,7 +219,7 @@ class CommandLimiter:
         for q in range(N_AXES):
             u = u_r[q]
             out[q] = u
-            if self._record(q, u, u):
+            if self._record(q, u):
                 exceeded = True
             # u_r's history becomes the applied one, so a later correction starts from rest.
             self._r1[q] = u
@@ -304,8 +301,11 @@ class CommandLimiter:
                 d2_n = d1_n - d1
             u = r0 + dd_n
             out[q] = u
-            if self._record(q, u, r0):
+            if self._record(q, u):
                 exceeded = True
+            self._r3[q] = self._r2[q]
+            self._r2[q] = r1
+            self._r1[q] = r0
             self._dd[q] = dd_n
             self._d1[q] = d1_n
             self._d2[q] = d2_n

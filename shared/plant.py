@@ -494,38 +494,41 @@ class Plant:
                 p_n = p + ax.c_a01 * w + ax.c_a02 * o + ax.c_b0 * w_cmd + ax.c_f0 * d
                 w_n = ax.c_a11 * w + ax.c_a12 * o + ax.c_b1 * w_cmd + ax.c_f1 * d
                 o_n = ax.c_a21 * w + ax.c_a22 * o + ax.c_b2 * w_cmd + ax.c_f2 * d
-                cap = ax.c_cap
-                if cap > 0.0:
-                    if w_n > cap:
-                        tf = ax.fc
-                    elif w_n < -cap:
-                        tf = -ax.fc
-                    else:
-                        tf = w_n / -ax.c_f1
-                    p_n += ax.c_f0 * tf
-                    w_n += ax.c_f1 * tf
-                    o_n += ax.c_f2 * tf
-                ax.p = p_n
-                ax.w = w_n
-                ax.o = o_n
+                self._land(ax, p_n, w_n, o_n, ax.c_cap, ax.c_f0, ax.c_f1, ax.c_f2)
                 continue
             p_n = ax.a00 * p + ax.a01 * w + ax.a02 * o + ax.b0 * u_eff + ax.f0 * d
             w_n = ax.a10 * p + ax.a11 * w + ax.a12 * o + ax.b1 * u_eff + ax.f1 * d
             o_n = ax.a20 * p + ax.a21 * w + ax.a22 * o + ax.b2 * u_eff + ax.f2 * d
-            if cap > 0.0:
-                if w_n > cap:
-                    tf = ax.fc
-                elif w_n < -cap:
-                    tf = -ax.fc
-                else:
-                    tf = w_n / -ax.f1
-                p_n += ax.f0 * tf
-                w_n += ax.f1 * tf
-                o_n += ax.f2 * tf
-            ax.p = p_n
-            ax.w = w_n
-            ax.o = o_n
+            self._land(ax, p_n, w_n, o_n, cap, ax.f0, ax.f1, ax.f2)
         self.cycle += 1
+
+    @staticmethod
+    def _land(
+        ax: _AxisState,
+        p_n: float,
+        w_n: float,
+        o_n: float,
+        cap: float,
+        f0: float,
+        f1: float,
+        f2: float,
+    ) -> None:
+        """Store the free step's state with Coulomb friction at the end-of-step velocity
+        (module docstring, step 3); ``f0, f1, f2`` are the disturbance column of the matrices
+        the free step used (normal or speed-clamped), ``cap = -f1 fc``."""
+        if cap > 0.0:
+            if w_n > cap:
+                tf = ax.fc
+            elif w_n < -cap:
+                tf = -ax.fc
+            else:
+                tf = w_n / -f1
+            p_n += f0 * tf
+            w_n += f1 * tf
+            o_n += f2 * tf
+        ax.p = p_n
+        ax.w = w_n
+        ax.o = o_n
 
     @staticmethod
     def _sensor_noise(

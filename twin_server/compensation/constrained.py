@@ -378,6 +378,24 @@ def _friction_sim(a, b, f, kp, kv, kiv_dt, kt, fc, u, tau, x0):  # type: ignore[
 
 
 @numba.njit(cache=True)
+def _congruence(pn, m, work, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """``out = m^T pn m`` for 6x6 ``pn`` (symmetric) and ``m``; ``work`` holds ``pn m``."""
+    for i in range(6):
+        for j in range(6):
+            acc = 0.0
+            for n in range(6):
+                acc += pn[i, n] * m[n, j]
+            work[i, j] = acc
+    for i in range(6):
+        for j in range(i, 6):
+            acc = 0.0
+            for n in range(6):
+                acc += m[n, i] * work[n, j]
+            out[i, j] = acc
+            out[j, i] = acc
+
+
+@numba.njit(cache=True)
 def _pdas_lq(  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     a, b, rw, qp, r, lo, hi, lvl, dval, wterm, target, max_iter, tol_feas, tol_mu, P, s, x, u, mu
 ):
@@ -441,19 +459,10 @@ def _pdas_lq(  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
                     kgain[k, i] = -g[i] / h
                 kf = -(r[k] + bs) / h
                 kff[k] = kf
-                # P A
-                for i in range(6):
-                    for j in range(6):
-                        acc = 0.0
-                        for n in range(6):
-                            acc += Pn[i, n] * a[n, j]
-                        pab[i, j] = acc
+                _congruence(Pn, a, pab, P[k])
                 for i in range(6):
                     for j in range(i, 6):
-                        acc = 0.0
-                        for n in range(6):
-                            acc += a[n, i] * pab[n, j]
-                        v = acc - g[i] * g[j] / h
+                        v = P[k, i, j] - g[i] * g[j] / h
                         P[k, i, j] = v
                         P[k, j, i] = v
                 P[k, 3, 3] += 2.0
@@ -472,19 +481,7 @@ def _pdas_lq(  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
                 for j in range(3 - L, 3):
                     for i in range(6):
                         ab[i, j] -= b[i]
-                for i in range(6):
-                    for j in range(6):
-                        acc = 0.0
-                        for n in range(6):
-                            acc += Pn[i, n] * ab[n, j]
-                        pab[i, j] = acc
-                for i in range(6):
-                    for j in range(i, 6):
-                        acc = 0.0
-                        for n in range(6):
-                            acc += ab[n, i] * pab[n, j]
-                        P[k, i, j] = acc
-                        P[k, j, i] = acc
+                _congruence(Pn, ab, pab, P[k])
                 for i in range(3 - L, 3):
                     for j in range(3 - L, 3):
                         P[k, i, j] += rw
