@@ -9,6 +9,7 @@ Tables 2-4.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 
@@ -21,6 +22,7 @@ from shared.feedback import ContourFeedback
 from shared.machine import Machine
 from shared.online import OnlineCycle
 from shared.plant import Plant, PlantTrace
+from shared.servo import ServoParams, discretize
 from shared.units import MRAD_PER_RAD, UM_PER_M
 from shared.validate import as_float_array
 
@@ -193,14 +195,11 @@ def run_online(
     limited = np.empty(n, dtype=bool)
     over = np.empty(n, dtype=bool)
     counted = np.empty(n, dtype=np.int64)
-    fault_cycle = -1
     est = cyc.estimate
     for k, (u, ref) in enumerate(zip(u_r.tolist(), pose_ref.tolist(), strict=True)):
         cyc.run(u, ref, feedback, None if offsets is None else offsets[k])
         over[k] = cyc.over_limit
         counted[k] = cyc.limit_cycles
-        if fault_cycle < 0 and plant.faulted:
-            fault_cycle = k
         out["position"][k] = cyc.position
         out["velocity"][k] = cyc.velocity
         out["current"][k] = cyc.current
@@ -217,7 +216,7 @@ def run_online(
         limited=limited,
         over_limit=over,
         command_limit_cycles=counted,
-        fault_cycle=fault_cycle,
+        fault_cycle=plant.fault_cycle,  # the plant counts cycles from its reset, like k
         fault_axis=plant.fault_axis,
         fault_text=plant.fault_text(),
         **out,
@@ -232,8 +231,15 @@ def critical_gain(machine: Machine, k_max: float = 100.0) -> tuple[float, ...]:
     ``1 + K G(z)`` with ``G(z) = C (zI - A)^-1 B``. Returns, per axis, the smallest K > 0 at
     which a closed-loop pole reaches the unit circle (``inf`` if none below ``k_max``).
     """
+    return _critical_gains(machine.servo, machine.cycle_time_s, k_max)
+
+
+@functools.lru_cache(maxsize=64)
+def _critical_gains(servo: tuple[ServoParams, ...], dt_s: float, k_max: float) -> tuple[float, ...]:
+    """:func:`critical_gain` of servo parameters (cached: every plan, case and warning of a
+    model asks for the same gains, and the search costs about 75 ms)."""
     out: list[float] = []
-    for d in machine.discrete_servos():
+    for d in (discretize(p, dt_s) for p in servo):
         c = np.array([1.0, 0.0, 0.0])
 
         def radius(k: float, d=d, c=c) -> float:  # type: ignore[no-untyped-def]

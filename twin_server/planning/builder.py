@@ -17,6 +17,7 @@ Stages, the same for every recipe:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -29,6 +30,7 @@ from shared.axes import AXIS_NAMES, N_AXES
 from shared.command_limits import CommandLimits, LimitUsage, limit_usage
 from shared.contour import ContourErrors, contour_errors
 from shared.machine import Machine
+from shared.servo import ServoParams, discretize
 from shared.validate import as_float_array
 from twin_server.compensation.constrained import compensate_constrained
 from twin_server.compensation.constrained import lead_cycles as constrained_lead_cycles
@@ -66,17 +68,25 @@ def _round_up(cycles: int) -> int:
 def settle_cycles(model: Machine, tolerance: float = SETTLE_TOLERANCE) -> int:
     """Cycles after which every axis' step response (ZOH model) stays within ``tolerance``."""
     worst = 1
-    for d in model.discrete_servos():
-        if float(np.abs(np.linalg.eigvals(d.a)).max()) >= 1.0:
-            raise RecipeError(f"model {model.name}: a servo axis is not stable")
-        x = np.zeros(3)
-        last_out = 0
-        for k in range(SETTLE_HORIZON_CYCLES):
-            x = d.a @ x + d.b
-            if abs(float(d.c @ x) - 1.0) > tolerance:
-                last_out = k + 1
-        worst = max(worst, last_out + 1)
+    for servo in model.servo:
+        worst = max(worst, _axis_settle_cycles(servo, model.cycle_time_s, tolerance))
     return worst
+
+
+@functools.lru_cache(maxsize=64)
+def _axis_settle_cycles(servo: ServoParams, dt_s: float, tolerance: float) -> int:
+    """:func:`settle_cycles` of one axis; cached: every plan of a model asks for the same axes
+    (and the simulation of the step response costs tens of ms)."""
+    d = discretize(servo, dt_s)
+    if float(np.abs(np.linalg.eigvals(d.a)).max()) >= 1.0:
+        raise RecipeError(f"servo {servo}: the axis is not stable")
+    x = np.zeros(3)
+    last_out = 0
+    for k in range(SETTLE_HORIZON_CYCLES):
+        x = d.a @ x + d.b
+        if abs(float(d.c @ x) - 1.0) > tolerance:
+            last_out = k + 1
+    return last_out + 1
 
 
 def pad_rest(x: Array, lead_in: int, lead_out: int) -> Array:
@@ -96,8 +106,6 @@ class CompensatedRun:
     pose : reference tool poses (tip m, unit orientation), padded.
     u_r : the commands sent to the controller.
     torque_offset : per-axis drive torque feed-forward (N or N m), zero without one.
-    target : what the compensation makes the model's axes follow (``u_m``, or ``u_m`` delayed
-        by a common number of cycles for the constrained kind); learning compares runs to it.
     predicted : axis positions of the twin's model on ``u_r`` (with friction if the recipe has
         it), encoder readings at the start of each cycle.
     lead_in, lead_out : standstill cycles before and after the interpolated path.
@@ -108,7 +116,6 @@ class CompensatedRun:
     pose: Array
     u_r: Array
     torque_offset: Array
-    target: Array
     predicted: Array
     lead_in: int
     lead_out: int
@@ -165,20 +172,20 @@ def compensate_interpolation(
     kind = recipe.compensation
     info: dict[str, Any] = {}
     if kind is CompensationKind.NONE:
-        u_r, torque, target = u_m, zeros, u_m
+        u_r, torque = u_m, zeros
         predicted = _simulate(model, recipe.friction, u_m)
     elif kind is CompensationKind.MPCC:
-        target = u_m if offset is None else u_m + offset
         if recipe.friction:
             comp = compensate_with_friction(model, u_m, pose, offset=offset)
             u_r, predicted = comp.u_r, comp.predicted.position
             info.update(friction_iterations=comp.iterations, friction_converged=comp.converged)
         else:
-            ref_pose = pose
+            reference, ref_pose = u_m, pose
             if offset is not None:
-                tips, oris = model.kinematics.forward_many(target)
+                reference = u_m + offset
+                tips, oris = model.kinematics.forward_many(reference)
                 ref_pose = np.hstack([tips, oris])
-            u_r = Mpcc(model).compensate(target, ref_pose)
+            u_r = Mpcc(model).compensate(reference, ref_pose)
             predicted = _simulate(model, False, u_r)
         torque = zeros
     else:
@@ -186,7 +193,6 @@ def compensate_interpolation(
             model, u_m, pose, limits, friction=recipe.friction, offset=offset
         )
         u_r, torque, predicted = con.u_r, con.torque_offset, con.predicted.position
-        target = u_m if offset is None else u_m + offset
         info.update(
             solve_s=round(float(con.solve_s), 4),
             qp_solves=con.qp_solves,
@@ -195,7 +201,7 @@ def compensate_interpolation(
             status=con.status,
         )
     return CompensatedRun(
-        u_m=u_m, pose=pose, u_r=u_r, torque_offset=torque, target=target, predicted=predicted,
+        u_m=u_m, pose=pose, u_r=u_r, torque_offset=torque, predicted=predicted,
         lead_in=lead_in, lead_out=lead_out, info=info,
     )  # fmt: skip
 
@@ -249,15 +255,6 @@ class Plan:
     @property
     def cycles(self) -> int:
         return int(self.u_m.shape[0])
-
-    @property
-    def target(self) -> Array:
-        """What the compensation makes the axes follow: ``u_m``, delayed by the compensation's
-        common delay (``extra["delay_cycles"]``) if it has one; learning compares runs to it."""
-        delay = int(self.extra.get("delay_cycles", 0) or 0)
-        if delay <= 0:
-            return self.u_m
-        return np.concatenate([np.repeat(self.u_m[:1], delay, axis=0), self.u_m[:-delay]])
 
     @property
     def mpcc(self) -> bool:

@@ -485,7 +485,7 @@ class ImproveService:
                         previous = align_offset(offset, plan.lead_in, plan.cycles)
                     learned = learn(
                         previous,
-                        plan.target,
+                        plan.u_m,
                         np.ascontiguousarray(rec["fAxisAct"]),
                         plan.dt_s,
                         LearningSettings(),
