@@ -37,8 +37,8 @@ from twin_server.compensation.constrained import lead_cycles as constrained_lead
 from twin_server.compensation.mpcc import Mpcc, MpccSettings
 from twin_server.identification.friction import compensate_with_friction
 from twin_server.interpolation import Interpolation
+from twin_server.interpolation.toolpaths import interpolate_toolpath
 from twin_server.planning.recipe import CompensationKind, PlanRecipe, RecipeError
-from twin_server.services.interpolation import interpolate_toolpath
 from twin_server.simulation import RunMetrics, critical_gain, evaluate
 from twin_server.toolpath.model import Toolpath
 

@@ -23,6 +23,7 @@ from sqlalchemy.orm import Session
 
 from shared.command_limits import LimitUsage
 from shared.errors import ContourTwinError
+from shared.machine import Machine
 from twin_server.db.models import PlanRow
 from twin_server.history import BlockStore
 from twin_server.planning.builder import TORQUE_FIELD, LearnedOffset, Plan, build_plan
@@ -199,7 +200,7 @@ class PlanService:
         self,
         plan_id: str,
         toolpath: Toolpath,
-        model: Any,
+        model: Machine,
         recipe: PlanRecipe,
         k_ce: float | None,
         offset: LearnedOffset | None,

@@ -1,52 +1,19 @@
-"""Interpolating a stored or loaded toolpath: its per-path limits become interpolator options.
-
-Shared by the REST service and the ``contour-twin interpolate`` command, so both run the same
-interpolation and write the same arrays.
+"""An interpolation's per-cycle arrays for the REST service and ``contour-twin interpolate``
+(JSON-able arrays, one ``.npz``); the interpolation itself is
+:mod:`twin_server.interpolation.toolpaths`, re-exported here for both callers.
 """
 
 from __future__ import annotations
 
 import io
-from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.machine import Machine
-from twin_server.interpolation import Interpolation, InterpolationOptions, interpolate
-from twin_server.toolpath.model import Toolpath
+from twin_server.interpolation import Interpolation
+from twin_server.interpolation.toolpaths import interpolate_toolpath, options_for
 
-
-def options_for(
-    toolpath: Toolpath,
-    *,
-    feed_override: float = 1.0,
-    max_cycles: int | None = None,
-) -> InterpolationOptions:
-    """Interpolator options with ``toolpath``'s own limits where it states them."""
-    options = InterpolationOptions(feed_override=feed_override)
-    lim = toolpath.limits
-    if lim.chord_error_max_m is not None:
-        options = replace(options, chord_error_max_m=lim.chord_error_max_m)
-    if lim.tip_acceleration_max_m_per_s2 is not None:
-        options = replace(options, tip_acceleration_max_m_per_s2=lim.tip_acceleration_max_m_per_s2)
-    if lim.tip_jerk_max_m_per_s3 is not None:
-        options = replace(options, tip_jerk_max_m_per_s3=lim.tip_jerk_max_m_per_s3)
-    if max_cycles is not None:
-        options = replace(options, max_cycles=max_cycles)
-    return options
-
-
-def interpolate_toolpath(
-    toolpath: Toolpath,
-    machine: Machine,
-    *,
-    feed_override: float = 1.0,
-    max_cycles: int | None = None,
-) -> Interpolation:
-    """Interpolate ``toolpath`` on ``machine`` (see :func:`options_for`)."""
-    options = options_for(toolpath, feed_override=feed_override, max_cycles=max_cycles)
-    return interpolate(toolpath.path, machine, options)
+__all__ = ["interpolate_toolpath", "interpolation_arrays", "interpolation_npz", "options_for"]
 
 
 def interpolation_arrays(result: Interpolation) -> dict[str, NDArray[np.float64]]:
