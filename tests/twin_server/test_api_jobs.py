@@ -107,3 +107,38 @@ def test_token_generated_beyond_loopback(
 
 def test_open_on_loopback_without_token(client: TestClient) -> None:
     assert upload(client).status_code == 201
+
+
+def wait_plan(client: TestClient, plan_id: str) -> Any:
+    deadline = time.monotonic() + 60
+    while (plan := client.get(f"/api/v1/plans/{plan_id}").json())["state"] not in (
+        "done",
+        "failed",
+    ):
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    assert plan["state"] == "done", plan["error"]
+    return plan
+
+
+def test_plans_report_command_limits_and_jobs_refuse_an_excess(client: TestClient) -> None:
+    toolpath = upload(client).json()["id"]
+    url = f"/api/v1/toolpaths/{toolpath}/plans"
+    default = wait_plan(client, client.post(url, json={"machine_id": "m1"}).json()["id"])
+    usage = default["result"]["command_limits"]
+    assert default["result"]["recipe"]["compensation"] == "constrained"
+    assert usage["within"] and usage["max_ratio"] <= 1.0 + 1e-6 and usage["cycles_over"] == 0
+    assert default["result"]["lead_in_cycles"] > 0 and default["result"]["lead_out_cycles"] > 0
+
+    body = {"machine_id": "m1", "compensation": "mpcc", "friction": False}
+    closed_form = wait_plan(client, client.post(url, json=body).json()["id"])
+    excess = closed_form["result"]["command_limits"]
+    assert not excess["within"] and excess["jerk"]["A"] > 10.0
+    assert any("exceed the command limits" in w for w in closed_form["result"]["warnings"])
+    job = {"machine_id": "m1", "plan_id": closed_form["id"], "mode": "mpcc"}
+    refused = client.post("/api/v1/jobs", json=job)
+    assert refused.status_code == 400
+    assert "exceeds the command limits" in refused.json()["detail"]
+    assert "jerk A" in refused.json()["detail"]
+    allowed = client.post("/api/v1/jobs", json={**job, "allow_limit_excess": True})
+    assert allowed.status_code == 201

@@ -22,7 +22,7 @@ from sqlalchemy import Engine, select, update
 from sqlalchemy.orm import Session
 
 from shared.ads_contract import COMMAND_DTYPE, SAMPLE_CAPACITY, SAMPLE_DTYPE
-from shared.command_limits import CommandLimitError, limit_usage
+from shared.command_limits import CommandLimitError, LimitUsage, limit_usage
 from shared.errors import ContourTwinError
 from shared.units import MRAD_PER_RAD, UM_PER_M
 from twin_server.cases import DU_MAX_PAPER
@@ -71,12 +71,7 @@ class JobRequest:
 
 def limit_refusal(plan_id: str, usage: dict[str, Any]) -> str:
     """The error text of a job refused because its plan exceeds the command limits."""
-    worst = ", ".join(
-        f"{kind} {axis} {ratio:.3g}x"
-        for kind in ("velocity", "acceleration", "jerk")
-        for axis, ratio in usage[kind].items()
-        if ratio > 1.0 + 1e-6
-    )
+    worst = ", ".join(LimitUsage.from_dict(usage).exceeded())
     return (
         f"plan {plan_id} exceeds the command limits ({worst}; {usage['cycles_over']} cycles): "
         "the drives would not follow it; plan with the constrained compensation or set "
