@@ -288,6 +288,9 @@ def test_job_started_from_the_page_completes_and_compares(stack: Stack, page: Pa
         "&& !document.querySelector('#plan-summary .warn')",
         timeout=JOB_TIMEOUT_S * 1000,
     )
+    # The default (constrained) plan shows its command-limit use, within every limit.
+    assert "planned jerk" in p.locator("#plan-limits").inner_text()
+    assert p.locator("#plan-limits td.over").count() == 0
     p.locator("#start-submit").click()
     p.wait_for_url("**/#/jobs/*", timeout=10_000)
     job_id = p.url.rsplit("/", 1)[-1]
@@ -307,6 +310,10 @@ def test_job_started_from_the_page_completes_and_compares(stack: Stack, page: Pa
         assert charts[name]["finite"] > 0, (name, charts[name])
     p.locator("#plot-top .scatterlayer .trace").first.wait_for(timeout=15_000)
     assert p.locator("#job-figures").is_visible()
+    limits = p.locator("#job-limits").inner_text()
+    assert "planned jerk" in limits and "applied jerk" in limits
+    applied = job["report"]["command_limits"]["applied"]["jerk"]["C"]
+    assert f"{applied:.3f}" in limits
     page.shot("job")
 
     p.locator("#job-info a", has_text="compare jobs").click()

@@ -2,7 +2,7 @@
 // the offending lines of the file), check a plan (predicted figures, the critical-gain warning
 // for K_ce), start a job with a compensation mode and K_ce.
 
-import { get, post, errorText, ApiError, el, fmt, shortId, localTime } from "./api.js";
+import { get, post, errorText, ApiError, el, fmt, shortId, localTime, limitTable } from "./api.js";
 
 const PLAN_POLL_MS = 400;
 const EXCERPT_LINES = 3; // lines shown around an offending G-code line
@@ -218,6 +218,7 @@ export function mountToolpaths(main, ctx) {
         el("p", {}, `Plan ${shortId(p.id)}: ${r.cycles} cycles, ${fmt(r.duration_s, 2, "s")}. Predicted TTP contour max ${fmt(pred.ttp_contour_max_um, 2, "µm")} (${r.mpcc ? "with MPCC" : "without MPCC"}; without: ${fmt(r.predicted.none.ttp_contour_max_um, 2, "µm")}).`),
         el("p", {}, `Critical K_ce: ${kmin.toFixed(4)} (axis ${axis}).`),
         ...r.warnings.map((w) => el("p", { class: "warn", role: "alert" }, `Warning: ${w}`)),
+        ...(r.command_limits ? [limitTable("plan-limits", `Command limits (${r.recipe?.compensation ?? "plan"}): peak use per axis`, [["planned", r.command_limits]])] : []),
       ),
     );
   }

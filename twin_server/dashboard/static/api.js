@@ -112,3 +112,37 @@ export function el(tag, attrs = {}, ...children) {
 }
 
 export const TERMINAL = new Set(["done", "failed", "cancelled"]);
+
+/** A ratio up to 1 + this counts as within its limit (shared/command_limits.py USAGE_SLACK). */
+const LIMIT_SLACK = 1e-6;
+
+/** Per-axis peak usage of the command limits (ratio to the limit) of one or more streams:
+ *  rows [[label, usage]] with usage = {velocity: {X: r, ...}, acceleration, jerk, max_ratio}. */
+export function limitTable(id, caption, rows) {
+  const axes = ["X", "Y", "Z", "A", "C"];
+  const kinds = ["velocity", "acceleration", "jerk"];
+  const body = [];
+  for (const [label, usage] of rows) {
+    if (!usage) continue;
+    for (const kind of kinds) {
+      body.push(
+        el(
+          "tr",
+          {},
+          el("th", { scope: "row" }, `${label} ${kind}`),
+          ...axes.map((a) => {
+            const r = usage[kind]?.[a];
+            return el("td", { class: r > 1 + LIMIT_SLACK ? "num over" : "num" }, fmt(r, 3));
+          }),
+        ),
+      );
+    }
+  }
+  return el(
+    "table",
+    { class: "list figures", id },
+    el("caption", {}, caption),
+    el("thead", {}, el("tr", {}, el("th", { scope: "col" }, "limit used (ratio)"), ...axes.map((a) => el("th", { scope: "col", class: "num" }, a)))),
+    el("tbody", {}, ...body),
+  );
+}

@@ -2,7 +2,7 @@
 // (top and side view, 3-D with WebGL), contour error along the path and over time, and per
 // axis the command, pre-compensated command, applied command and measured position.
 
-import { get, post, errorText, el, fmt, shortId, modeLabel, localTime, TERMINAL } from "./api.js";
+import { get, post, errorText, el, fmt, shortId, modeLabel, localTime, TERMINAL, limitTable } from "./api.js";
 import { lineChart, plot, webglAvailable, exaggerated, gainSelect, gainOf } from "./charts.js";
 
 const LIST_REFRESH_MS = 2000;
@@ -234,7 +234,18 @@ export function mountJob(main, ctx, jobId) {
       ...(job.error ? row("error", job.error) : []),
     );
     cancel.hidden = TERMINAL.has(job.state);
-    if (job.report) figures.replaceChildren(figuresTable(job.report));
+    if (job.report) {
+      const lim = job.report.command_limits;
+      figures.replaceChildren(
+        figuresTable(job.report),
+        ...(lim
+          ? [limitTable("job-limits", "Command limits: peak use per axis (> 1 exceeds the limit)", [
+              ["planned", lim.planned],
+              ["applied", lim.applied],
+            ])]
+          : []),
+      );
+    }
   }
 
   function renderWarnings() {
