@@ -28,7 +28,6 @@ import sys
 import time
 from array import array
 from collections.abc import Callable
-from enum import IntEnum
 
 from rt_controller.hold import JerkLimitedStop
 from rt_controller.image import LOOP_HEARTBEAT_OFFSET, ProcessImage
@@ -43,6 +42,7 @@ from shared.ads_contract import (
     ST_TWIN_STATUS,
     CommandFlag,
     ControlCommand,
+    LoopError,
     StatusFlag,
     TwinState,
     symbol,
@@ -97,31 +97,6 @@ _STATUS_SLOTS = {
     "nLastError": 39,
     "nCmdLimitCycles": 40,
 }
-
-
-class LoopError(IntEnum):
-    """``ST_TwinStatus.nLastError`` codes (``sLastError`` holds the details)."""
-
-    NONE = 0
-    NON_FINITE_RECORD = 1
-    """A command record holds NaN or infinity (FAULT)."""
-    CYCLE_SEQUENCE = 2
-    """A record's ``nCycle`` is not the next cycle index of the run (FAULT)."""
-    ORIENTATION_NOT_UNIT = 3
-    """A record's ``fOriRef`` is not a unit vector (FAULT)."""
-    RING_OVERFLOW = 4
-    """``nCmdWriteIndex`` is behind ``nCmdReadIndex`` or more than the capacity ahead (FAULT)."""
-    INVALID_PARAMS = 5
-    """``stParams`` rejected at START (the run does not start)."""
-    COMMAND_REFUSED = 6
-    """A control command not allowed in the current state (no state change)."""
-    UNKNOWN_COMMAND = 7
-    """``stControl.nCommand`` is not a :class:`ControlCommand` (no state change)."""
-    FOLLOWING_ERROR = 8
-    """A drive faulted on its following-error window and disabled itself (FAULT; the other
-    axes make the controlled stop). ``sLastError`` names axis, error and window."""
-    INTERNAL = 99
-    """An unexpected exception inside the cycle (FAULT; the plant is frozen until START)."""
 
 
 # ---------------------------------------------------------------------------- lateness window

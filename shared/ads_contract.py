@@ -236,6 +236,34 @@ class StatusFlag(IntFlag):
     """The applied command exceeded a command limit (velocity, acceleration or jerk)."""
 
 
+class LoopError(IntEnum):
+    """``ST_TwinStatus.nLastError`` codes (``sLastError`` holds the details).
+
+    The rt_controller reports these; a PLC that implements the contract uses the same codes
+    (``GVL_TwinConst.LoopError_*`` in plc/TwinCAT) so the twin can name them."""
+
+    NONE = 0
+    NON_FINITE_RECORD = 1
+    """A command record holds NaN or infinity (FAULT)."""
+    CYCLE_SEQUENCE = 2
+    """A record's ``nCycle`` is not the next cycle index of the run (FAULT)."""
+    ORIENTATION_NOT_UNIT = 3
+    """A record's ``fOriRef`` is not a unit vector (FAULT)."""
+    RING_OVERFLOW = 4
+    """``nCmdWriteIndex`` is behind ``nCmdReadIndex`` or more than the capacity ahead (FAULT)."""
+    INVALID_PARAMS = 5
+    """``stParams`` rejected at START (the run does not start)."""
+    COMMAND_REFUSED = 6
+    """A control command not allowed in the current state (no state change)."""
+    UNKNOWN_COMMAND = 7
+    """``stControl.nCommand`` is not a :class:`ControlCommand` (no state change)."""
+    FOLLOWING_ERROR = 8
+    """A drive faulted on its following-error window and disabled itself (FAULT; the other
+    axes make the controlled stop). ``sLastError`` names axis, error and window."""
+    INTERNAL = 99
+    """An unexpected exception inside the cycle (FAULT; the plant is frozen until START)."""
+
+
 # ---------------------------------------------------------------------------- structs
 ST_TWIN_COMMAND = StructType(
     "ST_TwinCommand",

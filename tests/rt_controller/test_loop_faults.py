@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 from rt_loop_helpers import LoopRig, Params, smooth_circle_records
 
-from rt_controller.loop import LoopError
-from shared.ads_contract import ControlCommand, StatusFlag, TwinState, symbol
+from shared.ads_contract import ControlCommand, LoopError, StatusFlag, TwinState, symbol
 from shared.machine import Machine, PlantSpec
 
 

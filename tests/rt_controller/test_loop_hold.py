@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 from rt_loop_helpers import LoopRig, Params, smooth_circle_records
 
-from rt_controller.loop import LoopError
-from shared.ads_contract import ControlCommand, StatusFlag, TwinState
+from shared.ads_contract import ControlCommand, LoopError, StatusFlag, TwinState
 from shared.machine import Machine, PlantSpec
 
 HOLD_GEN = int(StatusFlag.HOLD_GENERATED)

@@ -1,0 +1,27 @@
+(* Generated from shared/ads_contract.py by `python -m shared.plc_source`: do not edit. *)
+(* ST_TwinStatus: controller status, refreshed every cycle, polled by the twin every 100 ms; 248 bytes *)
+TYPE ST_TwinStatus :
+STRUCT
+    nCycle          : ULINT; (* +0: controller cycles since start-up *)
+    nJobCycle       : ULINT; (* +8: records consumed in the current run *)
+    nOverruns       : ULINT; (* +16: cycles that started late by more than one period *)
+    nLostCycles     : ULINT; (* +24: cycles skipped (stays 0: late cycles are caught up) *)
+    nSamplesLost    : ULINT; (* +32: samples overwritten before the client acknowledged *)
+    fLateLast_us    : LREAL; (* +40: lateness of the last cycle's wake-up (µs) *)
+    fLateMax_us     : LREAL; (* +48: largest lateness since the last RESET (µs) *)
+    fLateP99_us     : LREAL; (* +56: 99th percentile lateness over the last 10 s (µs) *)
+    fComputeLast_us : LREAL; (* +64: compute time of the last cycle (µs) *)
+    fComputeMax_us  : LREAL; (* +72: largest compute time since the last RESET (µs) *)
+    fAxisAct        : ARRAY [0..4] OF LREAL; (* +80: latest measured axis positions (m, rad) *)
+    fTtpError       : LREAL; (* +120: latest estimated TTP contour error (m) *)
+    fToriError      : LREAL; (* +128: latest estimated TORI contour error (rad) *)
+    eState          : UDINT; (* +136: TwinState *)
+    nFlags          : UDINT; (* +140: StatusFlag bits (sticky until RESET) *)
+    nUnderruns      : UDINT; (* +144: times the command ring ran empty while running *)
+    nCmdFill        : UDINT; (* +148: records waiting in the command ring *)
+    nCommandAck     : UDINT; (* +152: nSequence of the last control command acted on *)
+    nLastError      : UDINT; (* +156: code of the last error, 0 = none *)
+    nCmdLimitCycles : UDINT; (* +160: cycles of this run whose applied command exceeded a command limit *)
+    sLastError      : STRING(80); (* +164: text of the last error *)
+END_STRUCT
+END_TYPE
