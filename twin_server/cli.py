@@ -7,7 +7,8 @@ import json
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -103,7 +104,9 @@ def cmd_machine(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from twin_server.demo import run_demo
 
-    run_demo(args.machine, args.plant, args.dir, wait=not args.no_wait)
+    run_demo(
+        args.machine, args.plant, args.dir, wait=not args.no_wait, realtime=not args.no_realtime
+    )
     return 0
 
 
@@ -186,16 +189,18 @@ def cmd_interpolate(args: argparse.Namespace) -> int:
 
 
 def _server_or_emulator(args: argparse.Namespace) -> Any:
-    """A context manager giving the twin server to use: ``--url`` + ``--machine`` (a running
-    server), or without ``--machine`` an emulator of its own (rt_controller + twin server)."""
+    """A context manager giving the twin server to use: ``--url`` + ``--machine-id`` (a running
+    server), or without ``--machine-id`` an emulator of its own (rt_controller + twin server)."""
     from contextlib import nullcontext
 
     from twin_server.identification.closed_loop import Server, emulator
 
-    if args.machine is None:
-        return emulator(args.machine_file, args.plant, args.dir, sys.stdout)
+    if args.machine_id is None:
+        return emulator(args.machine, args.plant, args.dir, sys.stdout)
     token = args.token or os.environ.get("TWIN_API_TOKEN") or None
-    return nullcontext(Server(base_url=args.url.rstrip("/"), machine_id=args.machine, token=token))
+    return nullcontext(
+        Server(base_url=args.url.rstrip("/"), machine_id=args.machine_id, token=token)
+    )
 
 
 def cmd_improve(args: argparse.Namespace) -> int:
@@ -216,7 +221,7 @@ def cmd_optimize_feed(args: argparse.Namespace) -> int:
 
     identify_runs = args.identify_runs
     if identify_runs is None:
-        identify_runs = 1 if args.machine is None else 0
+        identify_runs = 1 if args.machine_id is None else 0
     with _server_or_emulator(args) as server:
         result = run_optimize_feed(
             server, args.path, args.tolerance_um, identify_runs=identify_runs
@@ -226,59 +231,150 @@ def cmd_optimize_feed(args: argparse.Namespace) -> int:
     return 0 if result["met_measured"] else 1
 
 
+# ---------------------------------------------------------------------------- argument types
+def _number(
+    kind: Callable[[str], float], test: Callable[[float], bool], need: str
+) -> Callable[[str], Any]:
+    """An argparse type: ``kind(text)`` that must pass ``test``; the message says ``need``."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number ({need})") from None
+        if not (math.isfinite(value) and test(value)):
+            raise argparse.ArgumentTypeError(f"{text!r}: need {need}")
+        return value
+
+    return parse
+
+
+POSITIVE_INT = _number(int, lambda v: v > 0, "an integer > 0")
+NON_NEGATIVE_INT = _number(int, lambda v: v >= 0, "an integer >= 0")
+POSITIVE_FLOAT = _number(float, lambda v: v > 0, "a number > 0")
+NON_NEGATIVE_FLOAT = _number(float, lambda v: v >= 0, "a number >= 0")
+FEED_OVERRIDE = _number(float, lambda v: 0 < v <= 2, "a factor in (0, 2]")
+
+
+def existing_file(text: str) -> Path:
+    """An argparse type: a file that exists (checked before any work starts)."""
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text}")
+    return path
+
+
+def machine_file(text: str) -> Path:
+    """A machine file; the message points to ``--machine-id`` for a server's machine id."""
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(
+            f"no such machine file: {text} (a machine id on a twin server goes in --machine-id)"
+        )
+    return path
+
+
+def output_file(text: str) -> Path:
+    """An argparse type: a file to write, in a directory that exists."""
+    path = Path(text)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"directory {parent} does not exist")
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a directory")
+    return path
+
+
+def package_version() -> str:
+    try:
+        return version("contour-twin")
+    except PackageNotFoundError:  # pragma: no cover - running from a checkout without install
+        return "unknown"
+
+
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows every option's default (unless it is None or a flag)."""
+
+
+def _subparser(sub: Any, name: str, help_text: str) -> argparse.ArgumentParser:
+    p: argparse.ArgumentParser = sub.add_parser(
+        name, help=help_text, description=help_text, formatter_class=_Formatter, allow_abbrev=False
+    )
+    return p
+
+
+def _machine_argument(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--machine", type=machine_file, default=DEFAULT_MACHINE, metavar="FILE",
+        help=f"machine file (TOML): {what}",
+    )  # fmt: skip
+
+
 def _closed_loop_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("path", metavar="PATH", help="s-curve, cone-frustum, circle or a toolpath file")
     p.add_argument(
-        "--machine", metavar="ID", help="machine id on the server at --url (default: start an "
+        "--machine-id", metavar="ID", help="machine id on the server at --url (default: start an "
         "emulator of its own: rt_controller on --plant and a twin server, as the demo does)",
     )  # fmt: skip
-    p.add_argument("--url", default="http://127.0.0.1:8000", help="twin server (with --machine)")
-    p.add_argument("--token", help="API token (default: TWIN_API_TOKEN)")
-    p.add_argument("--machine-file", type=Path, default=DEFAULT_MACHINE, help="for the emulator")
-    p.add_argument("--plant", type=Path, default=DEFAULT_PLANT, help="for the emulator")
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="twin server (with --machine-id)")
+    p.add_argument("--token", help="API token (default: the TWIN_API_TOKEN variable)")
+    _machine_argument(p, "the emulator's model")
+    p.add_argument("--plant", type=existing_file, default=DEFAULT_PLANT, metavar="FILE",
+                   help="plant file (TOML) of the emulator's rt_controller")  # fmt: skip
     p.add_argument("--dir", type=Path, help="emulator: keep database and logs here")
     p.add_argument("--json", action="store_true", help="last line: the result as JSON")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="contour-twin", description="contour-twin command line")
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser(
-        "machine", help="validate a machine file and print its servo stability report"
+    parser = argparse.ArgumentParser(
+        prog="contour-twin",
+        description="contour-twin command line: machine files, the demo, offline cases, "
+        "interpolation, and closed-loop runs against a twin server. "
+        "Machine files are --machine FILE everywhere; a twin server's machine is --machine-id ID.",
+        allow_abbrev=False,
     )
-    p.add_argument("machine_file", type=Path)
-    p.add_argument("--plant", type=Path, help="also load and check a plant file against it")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = _subparser(sub, "machine", "validate a machine file and print its servo stability report")
+    p.add_argument("machine_file", type=machine_file, metavar="MACHINE_FILE", help="machine file")
+    p.add_argument("--plant", type=existing_file, metavar="FILE",
+                   help="also load and check a plant file against it")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_machine)
-    p = sub.add_parser(
-        "demo",
-        help="the main job: rt_controller + twin server, S-shaped path run three times",
+    p = _subparser(
+        sub, "demo", "the main job: rt_controller + twin server, S-shaped path run three times"
     )
-    p.add_argument("--machine", type=Path, default=DEFAULT_MACHINE)
-    p.add_argument("--plant", type=Path, default=DEFAULT_PLANT)
+    _machine_argument(p, "the twin's model")
+    p.add_argument("--plant", type=existing_file, default=DEFAULT_PLANT, metavar="FILE",
+                   help="plant file (TOML) of the simulated machine")  # fmt: skip
     p.add_argument("--dir", type=Path, help="keep the database and logs here (default: temp)")
     p.add_argument("--no-wait", action="store_true", help="stop both processes at the end")
+    p.add_argument(
+        "--no-realtime", action="store_true",
+        help="run the rt_controller's loop without SCHED_FIFO priority and busy-wait (as root it "
+        "otherwise takes SCHED_FIFO 80 and spins 200 us before each deadline on one core)",
+    )  # fmt: skip
     p.set_defaults(func=cmd_demo)
-    p = sub.add_parser(
-        "cases", help="the paper's experiment offline: cases 1-6 on a plant unlike the model"
+    p = _subparser(
+        sub, "cases", "the paper's experiment offline: cases 1-6 on a plant unlike the model"
     )
     p.add_argument(
         "toolpath", metavar="PATH_OR_NAME", help="s-curve, cone-frustum, circle or a file"
     )
-    p.add_argument("--machine", type=Path, default=DEFAULT_MACHINE)
-    p.add_argument("--plant", type=Path, default=DEFAULT_PLANT)
+    _machine_argument(p, "the twin's model")
+    p.add_argument("--plant", type=existing_file, default=DEFAULT_PLANT, metavar="FILE",
+                   help="plant file (TOML) the cases run on")  # fmt: skip
     p.add_argument(
-        "--k-ce", type=float, nargs="+", default=[0.1, 0.2, 0.25, 0.3], help="gains of cases 3..."
-    )
+        "--k-ce", type=NON_NEGATIVE_FLOAT, nargs="+", default=[0.1, 0.2, 0.25, 0.3],
+        metavar="K", help="online feedback gains of cases 3 and up",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the cases as one JSON list")
     p.set_defaults(func=cmd_cases)
-    p = sub.add_parser(
-        "interpolate", help="interpolate a toolpath (standard name, .json or G-code file)"
-    )
+    p = _subparser(sub, "interpolate", "interpolate a toolpath (standard name, .json or G-code)")
     p.add_argument(
         "toolpath", metavar="PATH_OR_NAME", help="s-curve, cone-frustum, circle or a file"
     )
-    p.add_argument("--machine", type=Path, default=DEFAULT_MACHINE)
+    _machine_argument(p, "axis limits and kinematics")
     p.add_argument(
         "--format", default="auto", choices=("auto", "json", "g06.2", "g01"), help="source format"
     )
@@ -286,33 +382,37 @@ def build_parser() -> argparse.ArgumentParser:
         "--vector-convention",
         default="tip_to_pivot",
         choices=("tip_to_pivot", "pivot_to_tip"),
-        help="sign of the program's tool vectors (default: the paper's, A = 0 is (0, 0, -1))",
+        help="sign of the program's tool vectors (tip_to_pivot: the paper's, A = 0 is (0, 0, -1))",
     )
-    p.add_argument("--feed-override", type=float, default=1.0, help="factor on the feed (0..2]")
-    p.add_argument("--out", type=Path, help="write the per-cycle arrays (SI) to this .npz file")
+    p.add_argument("--feed-override", type=FEED_OVERRIDE, default=1.0, metavar="F",
+                   help="factor on the programmed feed, (0, 2]")  # fmt: skip
+    p.add_argument("--out", type=output_file, metavar="FILE.npz",
+                   help="write the per-cycle arrays (SI units) to this file")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     p.set_defaults(func=cmd_interpolate)
-    p = sub.add_parser(
-        "improve",
-        help="run a path, identify the servo model from the run, re-plan with it, run again",
+    p = _subparser(
+        sub, "improve", "run a path, identify the servo model from the run, re-plan, run again"
     )
     _closed_loop_arguments(p)
-    p.add_argument("--runs", type=int, default=3, help="number of runs K (default 3)")
-    p.add_argument("--mode", default="mpcc", choices=("mpcc", "mpcc+feedback"))
-    p.add_argument("--k-ce", type=float, help="online feedback gain (mode mpcc+feedback)")
+    p.add_argument("--runs", type=POSITIVE_INT, default=3, metavar="K", help="number of runs")
+    p.add_argument("--mode", default="mpcc", choices=("mpcc", "mpcc+feedback"),
+                   help="compensation of the runs")  # fmt: skip
+    p.add_argument("--k-ce", type=NON_NEGATIVE_FLOAT, metavar="K",
+                   help="online feedback gain (mode mpcc+feedback)")  # fmt: skip
     p.add_argument(
         "--learning", action="store_true",
         help="also correct each run's commands by the filtered measured error of the last",
     )  # fmt: skip
     p.set_defaults(func=cmd_improve)
-    p = sub.add_parser(
-        "optimize-feed",
-        help="lower the feed where the twin predicts the TTP tolerance is exceeded, then run it",
-    )
+    p = _subparser(
+        sub, "optimize-feed",
+        "lower the feed where the twin predicts the TTP tolerance is exceeded, then run it",
+    )  # fmt: skip
     _closed_loop_arguments(p)
-    p.add_argument("--tolerance-um", type=float, default=10.0, help="max TTP contour error")
+    p.add_argument("--tolerance-um", type=POSITIVE_FLOAT, default=10.0, metavar="UM",
+                   help="largest tool-tip contour error allowed, um")  # fmt: skip
     p.add_argument(
-        "--identify-runs", type=int,
+        "--identify-runs", type=NON_NEGATIVE_INT, metavar="K",
         help="improve runs (with identification) first; default 1 with the emulator, else 0",
     )  # fmt: skip
     p.set_defaults(func=cmd_optimize_feed)
@@ -320,12 +420,39 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point: exit 0 on success, 1 when a run missed its target, 2 on an error
+    (one line on stderr, never a traceback), 130 on Ctrl-C."""
+    import httpx
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
     except ContourTwinError as exc:
-        print(f"contour-twin: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(str(exc))
+    except BrokenPipeError:
+        # The reader went away (``| head``): stop quietly, as a Unix filter does.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
+    except httpx.HTTPStatusError as exc:
+        body = exc.response.text.strip()[:300]
+        return _fail(
+            f"twin server answered {exc.response.status_code} to {exc.request.url}: {body}"
+        )
+    except httpx.RequestError as exc:
+        return _fail(
+            f"cannot reach the twin server at {exc.request.url}: {exc or type(exc).__name__}"
+        )
+    except OSError as exc:
+        name = f": {exc.filename}" if exc.filename else ""
+        return _fail(f"{exc.strerror or exc}{name}")
+    except KeyboardInterrupt:
+        return 130
+
+
+def _fail(message: str) -> int:
+    print(f"contour-twin: error: {message}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

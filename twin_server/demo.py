@@ -20,7 +20,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +51,19 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child before exec (Linux): SIGTERM when the parent dies, even by SIGKILL, so that
+    no rt_controller (a SCHED_FIFO loop) outlives the command that started it."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+
+
 class Child:
     """A child process whose output is echoed to a log file and scanned for a ready line."""
 
@@ -59,7 +72,13 @@ class Child:
         self.log_path = log_path
         self._lines: queue.Queue[str] = queue.Queue()
         self.proc = subprocess.Popen(
-            argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
+            argv,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            preexec_fn=_die_with_parent,
         )
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -121,16 +140,24 @@ def emulator(
     machine_id: str = "demo",
     prefix: str = "contour-twin-demo-",
     keep: bool = False,
+    realtime: bool = True,
 ) -> Iterator[Emulator]:
     """An rt_controller on ``plant_file`` and a twin server (SQLite in ``workdir`` or a temporary
-    directory) with that one machine, on free loopback ports; both stopped at exit, the
-    temporary directory removed unless ``keep``. ``TWIN_DATABASE_URL`` and ``TWIN_API_TOKEN``
-    of the caller's environment are not passed on: the pair is self-contained."""
+    directory) with that one machine, on free loopback ports; both stopped at exit, also on
+    SIGTERM and SIGHUP; the temporary directory removed unless ``keep`` or a step failed (its
+    logs are then kept for the error message). ``TWIN_DATABASE_URL`` and ``TWIN_API_TOKEN`` of
+    the caller's environment are not passed on: the pair is self-contained. Without
+    ``realtime`` the rt_controller's loop runs at normal priority without busy-waiting."""
     tmp = Path(tempfile.mkdtemp(prefix=prefix)) if workdir is None else workdir
     tmp.mkdir(parents=True, exist_ok=True)
     ads_port, http_port = free_port(), free_port()
     env = dict(os.environ)
+    if not realtime:
+        env["RT_SCHED_PRIORITY"] = "0"
+        env["RT_SPIN_US"] = "0"
     rt = twin = None
+    failed = False
+    restore = _stop_on_signals()
     try:
         argv = [sys.executable, "-m", "rt_controller.main", "--machine", str(machine_file)]
         argv += ["--plant", str(plant_file), "--bind", "127.0.0.1", "--port", str(ads_port)]
@@ -155,12 +182,35 @@ def emulator(
         twin = Child("twin-server", argv, twin_env, tmp / "twin-server.log")
         print(twin.wait_ready("twin-server ready", READY_TIMEOUT_S), file=out, flush=True)
         yield Emulator(f"http://127.0.0.1:{http_port}", machine_id, tmp, rt, twin)
+    except Exception:
+        failed = True
+        raise
     finally:
         for child in (twin, rt):
             if child is not None:
                 child.stop()
-        if workdir is None and not keep:
+        restore()
+        if workdir is None and not keep and not failed:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
+def _stop_on_signals() -> Callable[[], None]:
+    """Turn SIGTERM and SIGHUP into SystemExit (so that the children are stopped as on
+    Ctrl-C); returns the function that restores the previous handlers. Outside the main
+    thread signals cannot be handled there, and nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = {sig: signal.signal(sig, _terminate) for sig in (signal.SIGTERM, signal.SIGHUP)}
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    return restore
 
 
 def run_demo(
@@ -169,9 +219,10 @@ def run_demo(
     workdir: Path | None,
     wait: bool,
     out: Any = sys.stdout,
+    realtime: bool = True,
 ) -> list[dict[str, Any]]:
     """Run the demo; returns the table rows (also printed)."""
-    with emulator(machine_file, plant_file, workdir, out, keep=wait) as emu:
+    with emulator(machine_file, plant_file, workdir, out, keep=wait, realtime=realtime) as emu:
         base = emu.base_url
         rows = _run_jobs(base, out)
         _print_table(rows, out)

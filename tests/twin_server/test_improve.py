@@ -66,7 +66,7 @@ def test_cli_improve_json_against_a_running_server(
     server: Server, improved: dict[str, Any]
 ) -> None:
     out = io.StringIO()
-    argv = ["improve", "s-curve", "--machine", server.machine_id, "--url", server.base_url]
+    argv = ["improve", "s-curve", "--machine-id", server.machine_id, "--url", server.base_url]
     with redirect_stdout(out):
         assert cli.main([*argv, "--runs", "1", "--json"]) == 0
     runs = json.loads(out.getvalue().strip().splitlines()[-1])
