@@ -51,6 +51,26 @@ _LETTER_HINTS = {
     "E": "E words are not supported",
 }
 
+SUPPORTED_DIALECTS = (
+    "ISO / Fanuc-style programs: G06.2 NURBS (Fanuc 30i) and G01 blocks with A/C angles or "
+    "I/J/K tool vectors (G43.4/G43.5)"
+)
+_FOREIGN_DIALECTS = (
+    (re.compile(r"\b(BEGIN|END)\s+PGM\b|\bTOOL\s+CALL\b|\bCYCL\s+DEF\b|\bPLANE\s+[A-Z]+|"
+                r"\bLBL\s|^\s*\d*\s*L\s+[XYZABC]?[+-]", re.I), "Heidenhain Klartext"),
+    (re.compile(r"\b(TRAORI|TRAFOOF|TRANSMIT|ORI(WKS|MKS|VECT|AXES|CONE|EULER|RPY)|CYCLE\d+|"
+                r"MSG\s*\(|DEF\s+(REAL|INT)|PROC\s)", re.I), "Siemens Sinumerik"),
+)  # fmt: skip
+
+
+def _foreign_dialect(code: str) -> str | None:
+    """The name of another control's programming language that ``code`` is written in."""
+    for pattern, name in _FOREIGN_DIALECTS:
+        if pattern.search(code):
+            return name
+    return None
+
+
 # G-codes accepted without effect on the path (plane, units mm, offsets, modes, cancels).
 _NEUTRAL_G = {
     "G17", "G18", "G19", "G21", "G40", "G49", "G54", "G55", "G56", "G57", "G58", "G59",
@@ -216,6 +236,12 @@ def _tool_vector(line: int, comments: list[str]) -> tuple[float, float, float] |
 def lex_line(line: int, raw: str) -> Block | None:
     """The :class:`Block` of one program line, or ``None`` for a line without code or comment."""
     code, comments = _split_comments(line, raw)
+    dialect = _foreign_dialect(code)
+    if dialect is not None:
+        raise line_error(
+            line, f"this looks like a {dialect} program, which is not supported; "
+            f"supported: {SUPPORTED_DIALECTS}",
+        )  # fmt: skip
     code = code.replace(" ", "").replace("\t", "").upper()
     if code in ("", "%") and not comments:
         return None
