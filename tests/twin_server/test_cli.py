@@ -55,11 +55,10 @@ def test_version(capsys: pytest.CaptureFixture[str]) -> None:
 def test_bad_arguments_are_refused_before_any_work(
     capsys: pytest.CaptureFixture[str], argv: list[str], message: str
 ) -> None:
-    t0 = time.monotonic()
     err = _error(capsys, argv)
     assert message in err
-    # Refused by the parser: no emulator was started, no identification run (those take s).
-    assert time.monotonic() - t0 < 5.0
+    # Refused by the parser (its usage line), so before any emulator or identification run.
+    assert err.startswith("usage: contour-twin ")
 
 
 def test_unreachable_server_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
