@@ -18,11 +18,11 @@ from shared.axes import LINEAR_AXES, Axis
 from shared.errors import ContourTwinError
 from shared.machine import Machine
 from shared.machine_file import load_machine, load_plant
+from shared.resources import default_machine_file, default_plant_file, shipped_file
 from shared.units import MRAD_PER_RAD, UM_PER_M
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_MACHINE = PROJECT_ROOT / "machines" / "well_damped_ac_head.toml"
-DEFAULT_PLANT = PROJECT_ROOT / "plants" / "mismatch.toml"
+DEFAULT_MACHINE = default_machine_file()
+DEFAULT_PLANT = default_plant_file()
 
 
 def stability_rows(machine: Machine) -> list[dict[str, object]]:
@@ -256,22 +256,23 @@ NON_NEGATIVE_FLOAT = _number(float, lambda v: v >= 0, "a number >= 0")
 FEED_OVERRIDE = _number(float, lambda v: 0 < v <= 2, "a factor in (0, 2]")
 
 
-def existing_file(text: str) -> Path:
-    """An argparse type: a file that exists (checked before any work starts)."""
-    path = Path(text)
-    if not path.is_file():
-        raise argparse.ArgumentTypeError(f"no such file: {text}")
-    return path
+def plant_file(text: str) -> Path:
+    """An argparse type: a plant file, or the name of a shipped one (``mismatch``)."""
+    try:
+        return shipped_file("plants", text)
+    except ContourTwinError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def machine_file(text: str) -> Path:
-    """A machine file; the message points to ``--machine-id`` for a server's machine id."""
-    path = Path(text)
-    if not path.is_file():
+    """A machine file or the name of a shipped one; the message points to ``--machine-id`` for a
+    server's machine id."""
+    try:
+        return shipped_file("machines", text)
+    except ContourTwinError as exc:
         raise argparse.ArgumentTypeError(
-            f"no such machine file: {text} (a machine id on a twin server goes in --machine-id)"
-        )
-    return path
+            f"{exc} (a machine id on a twin server goes in --machine-id)"
+        ) from None
 
 
 def output_file(text: str) -> Path:
@@ -306,7 +307,7 @@ def _subparser(sub: Any, name: str, help_text: str) -> argparse.ArgumentParser:
 def _machine_argument(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument(
         "--machine", type=machine_file, default=DEFAULT_MACHINE, metavar="FILE",
-        help=f"machine file (TOML): {what}",
+        help=f"machine file (TOML), or the name of a shipped one (machines/): {what}",
     )  # fmt: skip
 
 
@@ -319,8 +320,8 @@ def _closed_loop_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--url", default="http://127.0.0.1:8000", help="twin server (with --machine-id)")
     p.add_argument("--token", help="API token (default: the TWIN_API_TOKEN variable)")
     _machine_argument(p, "the emulator's model")
-    p.add_argument("--plant", type=existing_file, default=DEFAULT_PLANT, metavar="FILE",
-                   help="plant file (TOML) of the emulator's rt_controller")  # fmt: skip
+    p.add_argument("--plant", type=plant_file, default=DEFAULT_PLANT, metavar="FILE",
+                   help="plant file (TOML) or shipped name (plants/), emulator")  # fmt: skip
     p.add_argument("--dir", type=Path, help="emulator: keep database and logs here")
     p.add_argument("--json", action="store_true", help="last line: the result as JSON")
 
@@ -337,7 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     p = _subparser(sub, "machine", "validate a machine file and print its servo stability report")
     p.add_argument("machine_file", type=machine_file, metavar="MACHINE_FILE", help="machine file")
-    p.add_argument("--plant", type=existing_file, metavar="FILE",
+    p.add_argument("--plant", type=plant_file, metavar="FILE",
                    help="also load and check a plant file against it")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_machine)
@@ -345,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
         sub, "demo", "the main job: rt_controller + twin server, S-shaped path run three times"
     )
     _machine_argument(p, "the twin's model")
-    p.add_argument("--plant", type=existing_file, default=DEFAULT_PLANT, metavar="FILE",
+    p.add_argument("--plant", type=plant_file, default=DEFAULT_PLANT, metavar="FILE",
                    help="plant file (TOML) of the simulated machine")  # fmt: skip
     p.add_argument("--dir", type=Path, help="keep the database and logs here (default: temp)")
     p.add_argument("--no-wait", action="store_true", help="stop both processes at the end")
@@ -362,7 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
         "toolpath", metavar="PATH_OR_NAME", help="s-curve, cone-frustum, circle or a file"
     )
     _machine_argument(p, "the twin's model")
-    p.add_argument("--plant", type=existing_file, default=DEFAULT_PLANT, metavar="FILE",
+    p.add_argument("--plant", type=plant_file, default=DEFAULT_PLANT, metavar="FILE",
                    help="plant file (TOML) the cases run on")  # fmt: skip
     p.add_argument(
         "--k-ce", type=NON_NEGATIVE_FLOAT, nargs="+", default=[0.1, 0.2, 0.25, 0.3],

@@ -47,9 +47,9 @@ def test_version(capsys: pytest.CaptureFixture[str]) -> None:
         (["optimize-feed", "s-curve", "--identify-runs", "x"], "'x' is not a number"),
         (["interpolate", "circle", "--feed-override", "3"], "a factor in (0, 2]"),
         (["cases", "s-curve", "--k-ce", "nan"], "need a number >= 0"),
-        (["demo", "--machine", "nothere.toml"], "no such machine file: nothere.toml"),
+        (["demo", "--machine", "nothere.toml"], "no machine file 'nothere.toml'"),
         (["improve", "s-curve", "--machine", "demo"], "machine id on a twin server goes in"),
-        (["demo", "--plant", "nothere.toml"], "no such file: nothere.toml"),
+        (["demo", "--plant", "nothere.toml"], "no plant file 'nothere.toml'"),
     ],
 )
 def test_bad_arguments_are_refused_before_any_work(
@@ -59,6 +59,11 @@ def test_bad_arguments_are_refused_before_any_work(
     assert message in err
     # Refused by the parser (its usage line), so before any emulator or identification run.
     assert err.startswith("usage: contour-twin ")
+
+
+def test_shipped_machine_by_name(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["interpolate", "circle", "--machine", "paper_ac_head", "--json"]) == 0
+    assert '"machine": "paper_ac_head"' in capsys.readouterr().out
 
 
 def test_unreachable_server_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
