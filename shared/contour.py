@@ -106,7 +106,10 @@ def contour_errors(
     o_act: ArrayLike,
     start_segment: ArrayLike | None = None,
 ) -> ContourErrors:
-    """Batch foot-point search for ``m`` actual poses against the reference polyline.
+    """Contour errors of ``m`` actual poses against the reference polyline, in batch.
+
+    Foot point ``P_f`` on a segment by Eq. 5-6 and the search of Fig. 7, foot orientation by
+    :func:`slerp_many`, TTP and TORI errors by Eq. 8 (the angle by atan2).
 
     Parameters
     ----------

@@ -21,6 +21,15 @@ from shared.axes import N_AXES
 from shared.command_limits import USAGE_SLACK, CommandLimits
 from shared.errors import FeedbackError
 from shared.kinematics import AcHeadKinematics
+from shared.units import M_PER_MM
+
+PAPER_DU_MAX_MM_OR_RAD = 0.02
+"""The paper's Δu_max: 0.02 mm on linear axes and 0.02 rad on rotary axes, taken literally."""
+DU_MAX_PAPER: tuple[float, ...] = (PAPER_DU_MAX_MM_OR_RAD * M_PER_MM,) * 3 + (
+    PAPER_DU_MAX_MM_OR_RAD,
+) * 2
+"""The paper's Δu_max per axis X, Y, Z (m), A, C (rad): the default correction limit wherever
+one is needed (offline cases, simulation, jobs)."""
 
 
 class ContourFeedback:

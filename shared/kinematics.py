@@ -1,8 +1,8 @@
-"""AC-head five-axis kinematics (paper Eq. 3-4, 13-14): forward, inverse, Jacobian ``C_t``.
+"""AC-head five-axis kinematics: forward (:func:`tool_pose_into`), inverse, Jacobian ``C_t``.
 
 Axis positions ``q = (X, Y, Z, A, C)`` in m and rad; tool tip ``P (3,)`` in m; tool orientation
 ``O (3,)`` a unit vector pointing from the tool tip towards the pivot (A = 0 gives
-``O = (0, 0, -1)``, Eq. 3). With ``a = A - a0`` and ``c = C - c0``:
+``O = (0, 0, -1)``). With ``a = A - a0`` and ``c = C - c0``:
 
     P = (X - x0 + L sin a sin c,  Y - y0 - L sin a cos c,  Z - z0 + L cos a)
     O = (-sin a sin c,  sin a cos c,  -cos a)
@@ -11,13 +11,20 @@ The paper applies a0/c0 to the orientation rows only; here the physical angles `
 used in both, which is the consistent reading (identical for a0 = c0 = 0, see docs/model.md).
 Every function comes as a single-pose and a batch (``_many``) variant; ``*_into`` variants take
 and fill plain float lists for the 2 ms loop and allocate no arrays.
+
+The forward kinematics is written once, :func:`tool_pose_into`, plain Python on indexable
+floats: the 2 ms loop calls it as it is, and :meth:`AcHeadKinematics.forward_many` and the MPCC
+recursion call it compiled by numba (:func:`jit_tool_pose_into`). numba is imported on the first
+compiled use only, so the rt_controller, which needs the plain function alone, never loads it.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import MutableSequence, Sequence
-from dataclasses import dataclass
+import threading
+from collections.abc import Callable, MutableSequence, Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -29,6 +36,93 @@ from shared.validate import as_float_array
 TWO_PI = 2.0 * math.pi
 
 Array = NDArray[np.float64]
+
+
+def tool_pose_into(q: Any, geometry: Any, out: Any) -> None:
+    """Forward kinematics of the AC head (Eq. 3): tool pose of axis positions ``q``, into ``out``.
+
+    The one definition of the forward kinematics; trusted input, no checks, no allocation.
+
+    Parameters
+    ----------
+    q : sequence of 5 floats or ndarray, shape (5,)
+        Axis positions X, Y, Z (m), A, C (rad).
+    geometry : sequence of 6 floats or ndarray, shape (6,)
+        ``(L, x0, y0, z0, a0, c0)``: tool length and zero offsets, m and rad
+        (:attr:`AcHeadKinematics.geometry`).
+    out : mutable sequence of 6 floats or ndarray, shape (6,)
+        Receives the tool tip ``(px, py, pz)`` in m and the unit orientation ``(oi, oj, ok)``
+        (tip towards pivot).
+    """
+    a = q[3] - geometry[4]
+    c = q[4] - geometry[5]
+    sa = math.sin(a)
+    ca = math.cos(a)
+    sc = math.sin(c)
+    cc = math.cos(c)
+    length = geometry[0]
+    out[0] = q[0] - geometry[1] + length * sa * sc
+    out[1] = q[1] - geometry[2] - length * sa * cc
+    out[2] = q[2] - geometry[3] + length * ca
+    out[3] = -sa * sc
+    out[4] = sa * cc
+    out[5] = -ca
+
+
+def _tool_poses(q: Array, geometry: Array, tips: Array, oris: Array) -> None:
+    """:func:`tool_pose_into` for each row of ``q (n, 5)`` into ``tips (n, 3)``, ``oris (n, 3)``.
+
+    Compiled by numba (:func:`_jit_kernels`); written as plain Python for that.
+    """
+    pose = np.empty(6)
+    for k in range(q.shape[0]):
+        tool_pose_into(q[k], geometry, pose)
+        for i in range(3):
+            tips[k, i] = pose[i]
+            oris[k, i] = pose[3 + i]
+
+
+@dataclass(frozen=True, slots=True)
+class _Kernels:
+    tool_pose_into: Callable[..., None]  # (q (5,), geometry (6,), out (6,))
+    tool_poses: Callable[..., None]  # (q (n, 5), geometry (6,), tips (n, 3), oris (n, 3))
+
+
+_JIT_LOCK = threading.Lock()
+_JIT: list[_Kernels] = []
+
+
+def _jit_kernels() -> _Kernels:
+    """The numba-compiled :func:`tool_pose_into` and batch kernel, built on first use.
+
+    Deferred so that a process that only runs the plain-Python 2 ms path (the rt_controller)
+    does not import numba (a quarter of a second and an LLVM in memory). ``register_jitable``
+    lets compiled code call :func:`tool_pose_into` by name and leaves it a plain function.
+    """
+    if not _JIT:
+        with _JIT_LOCK:
+            if not _JIT:
+                import numba
+                from numba.extending import register_jitable
+
+                register_jitable(tool_pose_into)
+                _JIT.append(
+                    _Kernels(
+                        tool_pose_into=numba.njit(cache=True)(tool_pose_into),
+                        tool_poses=numba.njit(cache=True)(_tool_poses),
+                    )
+                )
+    return _JIT[0]
+
+
+def jit_tool_pose_into() -> Callable[..., None]:
+    """:func:`tool_pose_into` compiled by numba, for other compiled code (the MPCC recursion).
+
+    Calling it also registers :func:`tool_pose_into` with numba, so compiled functions may call
+    the plain function by name as well. numba's cache of a caller watches only the caller's own
+    file: after a change to :func:`tool_pose_into`, clear the callers' caches (``__pycache__``).
+    """
+    return _jit_kernels().tool_pose_into
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,6 +153,10 @@ class AcHeadKinematics:
     travel_min: tuple[float, ...] = (-math.inf,) * N_AXES
     travel_max: tuple[float, ...] = (math.inf,) * N_AXES
     singular_tol_rad: float = 1e-7
+    geometry: tuple[float, float, float, float, float, float] = field(
+        init=False, repr=False, compare=False
+    )
+    """``(L, x0, y0, z0, a0, c0)``, the ``geometry`` argument of :func:`tool_pose_into`."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.tool_length_m) and self.tool_length_m > 0.0):
@@ -82,6 +180,8 @@ class AcHeadKinematics:
             raise KinematicsError(
                 f"singular_tol_rad: expected 0 < value < 0.1, got {self.singular_tol_rad!r}"
             )
+        geometry = (self.tool_length_m, self.x0_m, self.y0_m, self.z0_m, self.a0_rad, self.c0_rad)
+        object.__setattr__(self, "geometry", tuple(float(v) for v in geometry))
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -104,35 +204,17 @@ class AcHeadKinematics:
     def forward_many(self, q: ArrayLike) -> tuple[Array, Array]:
         """Batch forward kinematics: ``q (n, 5)`` -> tips ``(n, 3)``, orientations ``(n, 3)``."""
         qa = as_float_array("q", q, (None, N_AXES))
-        a = qa[:, Axis.A] - self.a0_rad
-        c = qa[:, Axis.C] - self.c0_rad
-        sa, ca, sc, cc = np.sin(a), np.cos(a), np.sin(c), np.cos(c)
-        L = self.tool_length_m
         tips = np.empty((qa.shape[0], 3))
-        tips[:, 0] = qa[:, Axis.X] - self.x0_m + L * sa * sc
-        tips[:, 1] = qa[:, Axis.Y] - self.y0_m - L * sa * cc
-        tips[:, 2] = qa[:, Axis.Z] - self.z0_m + L * ca
         oris = np.empty((qa.shape[0], 3))
-        oris[:, 0] = -sa * sc
-        oris[:, 1] = sa * cc
-        oris[:, 2] = -ca
+        _jit_kernels().tool_poses(qa, np.asarray(self.geometry), tips, oris)
         return tips, oris
 
     def forward_into(self, q: Sequence[float], out: MutableSequence[float]) -> None:
-        """Trusted fast path: ``(px, py, pz, oi, oj, ok)`` of ``q`` (5 floats) into ``out``."""
-        a = q[3] - self.a0_rad
-        c = q[4] - self.c0_rad
-        sa = math.sin(a)
-        ca = math.cos(a)
-        sc = math.sin(c)
-        cc = math.cos(c)
-        L = self.tool_length_m
-        out[0] = q[0] - self.x0_m + L * sa * sc
-        out[1] = q[1] - self.y0_m - L * sa * cc
-        out[2] = q[2] - self.z0_m + L * ca
-        out[3] = -sa * sc
-        out[4] = sa * cc
-        out[5] = -ca
+        """Trusted fast path: ``(px, py, pz, oi, oj, ok)`` of ``q`` (5 floats) into ``out``.
+
+        :func:`tool_pose_into` as plain Python (no numba call overhead, no allocation).
+        """
+        tool_pose_into(q, self.geometry, out)
 
     # ------------------------------------------------------------------ inverse
     def inverse(
@@ -166,7 +248,7 @@ class AcHeadKinematics:
     def inverse_many(
         self, tips: ArrayLike, orientations: ArrayLike, c_ref_rad: float | None = None
     ) -> Array:
-        """Batch inverse kinematics along a path: ``(n, 3), (n, 3)`` -> ``q (n, 5)``.
+        """Batch inverse kinematics (Eq. 4) along a path: ``(n, 3), (n, 3)`` -> ``q (n, 5)``.
 
         C is unwrapped along the path: each sample takes the branch nearest the previous sample's
         C (the first sample's nearest ``c_ref_rad``, see :meth:`inverse`). Samples at the
@@ -220,10 +302,10 @@ class AcHeadKinematics:
     def inverse_into(
         self, pose: Sequence[float], c_ref_rad: float, out: MutableSequence[float]
     ) -> None:
-        """Trusted fast path: axis positions of ``pose = (px, py, pz, oi, oj, ok)`` into ``out``.
+        """Trusted fast path of :meth:`inverse`: axes of ``pose`` (6 floats) into ``out`` (5).
 
-        ``pose``'s orientation must be a unit vector; the branch nearest ``c_ref_rad`` is taken
-        and C is held at it at the singularity. No travel check.
+        ``pose = (px, py, pz, oi, oj, ok)``, its orientation a unit vector; the branch nearest
+        ``c_ref_rad`` is taken and C is held at it at the singularity. No travel check.
         """
         oi = pose[3]
         oj = pose[4]
@@ -260,12 +342,14 @@ class AcHeadKinematics:
 
     # ------------------------------------------------------------------ Jacobian
     def jacobian(self, q: ArrayLike) -> Array:
-        """``C_t (6, 5)`` of Eq. 14: tool pose increments ``(ΔP, ΔO)`` from axis increments."""
+        """``C_t (6, 5)`` at one pose ``q (5,)`` (see :meth:`jacobian_many`)."""
         qa = as_float_array("q", q, (N_AXES,))
         return self.jacobian_many(qa[None])[0]
 
     def jacobian_many(self, q: ArrayLike) -> Array:
-        """Batch ``C_t``: ``q (n, 5)`` -> ``(n, 6, 5)``.
+        """Jacobian ``C_t`` (Eq. 13-14, errata rows): ``q (n, 5)`` -> ``(n, 6, 5)``.
+
+        ``C_t`` maps axis-position increments to tool-pose increments ``(ΔP, ΔO)``.
 
         ``C_t = [[I3, -L T_R], [0, T_R]]`` with
         ``T_R = [[-cos a sin c, -sin a cos c], [cos a cos c, -sin a sin c], [sin a, 0]]``.

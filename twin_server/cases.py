@@ -1,7 +1,7 @@
 """The paper's experiment offline: cases 1-6 on a plant that differs from the twin's model.
 
-case 1: no compensation; case 2: MPCC (the paper's closed form, Eq. 24); cases 3-6: MPCC +
-online feedback (Eq. 26) with K_ce = 0.1, 0.2, 0.25, 0.3 and Δu_max = 0.02 mm (or 0.02 rad).
+case 1: no compensation; case 2: MPCC (the paper's closed form, :meth:`Mpcc.gains`); cases 3-6:
+MPCC + online feedback (Eq. 26) with K_ce = 0.1, 0.2, 0.25, 0.3 and Δu_max = 0.02 mm (or 0.02 rad).
 Each case's plan is built by the plan pipeline (:mod:`twin_server.planning`, the toolpath's own
 limits, rest to rest with lead-in and lead-out) and runs through the plant with the
 rt_controller's per-cycle code; every cycle is evaluated against the interpolated path.
@@ -20,8 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.axes import AXIS_NAMES
+from shared.feedback import DU_MAX_PAPER
 from shared.machine import Machine, PlantSpec
-from shared.units import M_PER_MM
 from twin_server.planning import CompensationKind, Plan, PlanRecipe, build_plan
 from twin_server.simulation import RunMetrics, critical_gain, evaluate, run_online
 from twin_server.toolpath.model import Toolpath
@@ -29,11 +29,6 @@ from twin_server.toolpath.model import Toolpath
 Array = NDArray[np.float64]
 
 PAPER_K_CE: tuple[float, ...] = (0.1, 0.2, 0.25, 0.3)
-PAPER_DU_MAX_MM_OR_RAD = 0.02
-"""The paper's Δu_max: 0.02 mm on linear axes and 0.02 rad on rotary axes."""
-DU_MAX_PAPER: tuple[float, ...] = (PAPER_DU_MAX_MM_OR_RAD * M_PER_MM,) * 3 + (
-    PAPER_DU_MAX_MM_OR_RAD,
-) * 2
 
 MODE_WINDOW_S = 0.1
 """Window of the correction's RMS in :func:`sustained_mode_ratio`."""

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from shared.axes import N_AXES
 from shared.contour import ContourErrors, contour_errors
-from shared.feedback import ContourFeedback
+from shared.feedback import DU_MAX_PAPER, ContourFeedback
 from shared.machine import Machine
 from shared.online import OnlineCycle
 from shared.plant import Plant, PlantTrace
@@ -167,7 +167,7 @@ def run_online(
     pose_ref: Array,
     *,
     k_ce: float = 0.0,
-    du_max: tuple[float, ...] = (2e-5, 2e-5, 2e-5, 0.02, 0.02),
+    du_max: tuple[float, ...] = DU_MAX_PAPER,
     feedback: bool = False,
     torque_offset: Array | None = None,
 ) -> OnlineTrace:

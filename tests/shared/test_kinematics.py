@@ -1,6 +1,10 @@
 from __future__ import annotations
 
+import dataclasses
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,7 +12,9 @@ from numpy.testing import assert_allclose
 
 from shared.axes import Axis
 from shared.errors import KinematicsError, NonFiniteError, ShapeError
-from shared.kinematics import AcHeadKinematics
+from shared.kinematics import AcHeadKinematics, jit_tool_pose_into
+
+ROOT = Path(__file__).resolve().parents[2]
 
 TRAVEL_MIN = (-0.5, -0.5, -0.5, -math.radians(110), -math.radians(720))
 TRAVEL_MAX = (0.5, 0.5, 0.5, math.radians(110), math.radians(720))
@@ -141,6 +147,46 @@ def test_fast_paths_match_batch(ac_head: AcHeadKinematics) -> None:
         assert_allclose(out6, np.concatenate([tips[k], oris[k]]), atol=1e-15)
         ac_head.inverse_into(out6, q[k, Axis.C] + 0.3, out5)
         assert_allclose(out5, q[k], atol=1e-9)
+
+
+def test_one_forward_kinematics_on_every_path(ac_head: AcHeadKinematics) -> None:
+    # forward_many (compiled), forward_into (plain Python) and the compiled kernel the MPCC
+    # recursion calls are one function, tool_pose_into (bit-identical on the development machine;
+    # the tolerance leaves room for a compiler that fuses a multiply-add).
+    q = random_poses(np.random.default_rng(11), 200)
+    tips, oris = ac_head.forward_many(q)
+    kernel = jit_tool_pose_into()
+    geometry = np.asarray(ac_head.geometry)
+    plain = [0.0] * 6
+    compiled = np.empty(6)
+    for k in range(q.shape[0]):
+        ac_head.forward_into(q[k].tolist(), plain)
+        kernel(q[k], geometry, compiled)
+        assert_allclose(plain, np.concatenate([tips[k], oris[k]]), rtol=0, atol=1e-15)
+        assert_allclose(compiled, plain, rtol=0, atol=1e-15)
+
+
+def test_geometry_follows_the_fields(ac_head: AcHeadKinematics) -> None:
+    assert ac_head.geometry == (0.075, 0.012, -0.003, 0.1, 0.0, 0.0)
+    longer = dataclasses.replace(ac_head, tool_length_m=0.1, c0_rad=0.5)
+    assert longer.geometry == (0.1, 0.012, -0.003, 0.1, 0.0, 0.5)
+    tip, _ = longer.forward([0.0, 0.0, 0.0, 0.0, 0.0])
+    assert_allclose(tip, [-0.012, 0.003, 0.0], atol=1e-15)
+
+
+@pytest.mark.e2e
+def test_the_2ms_path_never_loads_numba() -> None:
+    # The rt_controller's loop calls the plain function; numba is for the twin's batch paths.
+    code = (
+        "import sys\n"
+        "import rt_controller.loop, rt_controller.main, rt_controller.rt_process\n"
+        "from shared.kinematics import AcHeadKinematics\n"
+        "out = [0.0] * 6\n"
+        "AcHeadKinematics(0.075).forward_into([0.1, 0.2, 0.3, 0.4, 0.5], out)\n"
+        "assert out[5] != 0.0\n"
+        "assert 'numba' not in sys.modules, 'numba was imported'\n"
+    )
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, timeout=120)
 
 
 @pytest.mark.parametrize(

@@ -20,6 +20,7 @@ from twin_server.interpolation import (
     check_limits,
     interpolate,
 )
+from twin_server.interpolation.arclength import SpanPolynomials
 from twin_server.interpolation.schedule import (
     PoseEvaluator,
     acceleration_scans,
@@ -280,6 +281,23 @@ def test_arc_length_table_of_a_circle() -> None:
     step = np.linalg.norm(np.diff(p, axis=0), axis=1)
     # Chords of 6.3 µm on r = 20 mm differ from the arc by 4e-9 relative.
     assert_allclose(step, s[1] - s[0], rtol=1e-6)
+
+
+def test_span_polynomials_and_nurbs_share_the_quotient_rule() -> None:
+    # A rational quarter circle (middle weight sqrt(1/2)): exact, so its derivatives are known.
+    quarter = Nurbs(
+        2, [0, 0, 0, 1, 1, 1], [[1, 0, 0], [1, 1, 0], [0, 1, 0]], [1, math.sqrt(0.5), 1]
+    )
+    u = np.linspace(0.0, 1.0, 101)
+    direct = quarter.derivatives(u, 2)
+    by_span = SpanPolynomials.of(quarter).derivatives(u, 2)
+    for d, s in zip(direct, by_span, strict=True):
+        assert_allclose(s.T, d, rtol=0, atol=1e-12)
+    p, d1, d2 = direct
+    # |P| = 1, so P . P' = 0 and P . P'' = -|P'|².
+    assert_allclose(np.linalg.norm(p, axis=1), 1.0, rtol=0, atol=1e-14)
+    assert_allclose(np.einsum("ij,ij->i", p, d1), 0.0, rtol=0, atol=1e-13)
+    assert_allclose(np.einsum("ij,ij->i", p, d2), -np.einsum("ij,ij->i", d1, d1), atol=1e-12)
 
 
 def test_options_are_validated() -> None:

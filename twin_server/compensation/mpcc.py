@@ -32,12 +32,17 @@ from threadpoolctl import ThreadpoolController
 
 from shared.axes import N_AXES
 from shared.errors import ContourTwinError
+from shared.kinematics import jit_tool_pose_into
 from shared.machine import Machine
 from shared.servo import machine_state_space
 from shared.validate import as_float_array
 
 Array = NDArray[np.float64]
 N_POSE = 6
+
+# The model's forward kinematics in the recursion. _recursion's numba cache does not see changes
+# to shared/kinematics.py; test_mpcc's per-cycle reference (plain kinematics) would disagree.
+_tool_pose_into = jit_tool_pose_into()
 
 
 class MpccError(ContourTwinError, ValueError):
@@ -105,7 +110,7 @@ class MpccSettings:
 
 
 def prediction_matrices(a_m: Array, b_m: Array, c_m: Array, horizon: int) -> tuple[Array, Array]:
-    """``A_Fy (5N, 15)`` and ``B_Fy (5N, 5N)`` of Eq. 20 (sums from i = 0, errata).
+    """``A_Fy (5N, 15)``, ``B_Fy (5N, 5N)`` of the prediction, Eq. 16-20 (sums from i = 0, errata).
 
     Row block j (1..N) predicts y(k+j) - y(k): ``A_Fy[j] = sum_{i=1..j} C A^i`` and
     ``B_Fy[j, l] = sum_{m=0..j-1-l} C A^m B`` for the increment applied in cycle k+l.
@@ -188,16 +193,15 @@ class Mpcc:
         self._schur = _schur_parts(const_m, self._p_ab, self._qt6, self._perm, s.horizon)
         self._a_axes = np.stack([sv.a for sv in servos])  # (5, 3, 3)
         self._b_axes = np.stack([sv.b for sv in servos])  # (5, 3)
-        kin = machine.kinematics
-        self._kin = np.array(
-            [kin.tool_length_m, kin.x0_m, kin.y0_m, kin.z0_m, kin.a0_rad, kin.c0_rad]
-        )
+        self._kin = np.array(machine.kinematics.geometry)
 
     # ------------------------------------------------------------------ gains
     def gains(self, q_ref: ArrayLike) -> tuple[Array, Array]:
-        """Exact Eq. 24 gains at reference axis poses ``q_ref (m, 5)``.
+        """Exact gains of the closed form (Eq. 21-24) at reference axis poses ``q_ref (m, 5)``.
 
-        Returns ``K_m (m, 5, 5N)`` and ``K_t (m, 5, 6N)`` with ``v(k) = K_m E_m + K_t E_t``.
+        ``V = (B_Fy'Qm B_Fy + B_Ft'Qt B_Ft + Qu)^-1 (B_Fy'Qm E_m + B_Ft'Qt E_t)`` minimises the
+        cost of Eq. 22 with ``Y_m`` of Eq. 21; its first block is ``v(k)``. Returns
+        ``K_m (m, 5, 5N)`` and ``K_t (m, 5, 6N)`` with ``v(k) = K_m E_m + K_t E_t``.
         """
         q = as_float_array("q_ref", q_ref, (None, N_AXES))
         k_m, k_t, _ = self._node_gains(q)
@@ -247,7 +251,7 @@ class Mpcc:
         return (*self._gains_from_y(y, ct), ct)
 
     def _node_gains_direct(self, q: Array) -> tuple[Array, Array, Array]:
-        """Reference: the same gains by a plain 50x50 solve of Eq. 24's matrix."""
+        """Reference: the gains of :meth:`gains` by a plain 50x50 solve of its matrix."""
         mdl = self._model
         n_h = self.settings.horizon
         m = q.shape[0]
@@ -259,7 +263,10 @@ class Mpcc:
         return (*self._gains_from_y(y, ct), ct)
 
     def _gains_from_y(self, y: Array, ct: Array) -> tuple[Array, Array]:
-        """``K_m = Y' B_Fy' Qm`` and ``K_t = Y' B_Ft' Qt`` from ``Y = M^-1 E5 (m, 5N, 5)``."""
+        """``K_m = Y' B_Fy' Qm`` and ``K_t = Y' B_Ft' Qt`` from ``Y = M^-1 E5 (m, 5N, 5)``.
+
+        The tool-pose prediction enters as ``B_Ft = (I_N ⊗ C_t) B_Fy``.
+        """
         mdl = self._model
         n_h = self.settings.horizon
         m = y.shape[0]
@@ -449,14 +456,14 @@ def _gain_nodes(q: Array, tolerance_rad: float, stride: int) -> NDArray[np.int64
 def _recursion(big, r_pre, l_nodes, nodes, du, a_axes, b_axes, kin, x, x_prev, u_prev, u_r):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     """The per-cycle MPCC recurrence, in place on x, x_prev, u_prev; fills ``u_r``.
 
-    ``v = G r - L_y y_m - L_t y_t - L_x Δx``, ``u_r = u_r(k-1) + Δu_m + v``,
-    ``x(k+1) = A x + B u_r``. ``G = big`` and ``L = [L_y (5x5), L_t (5x6), L_x (5x15)]``
-    (row-major) are given at ``nodes`` and interpolated linearly in between; ``r_pre[k]`` is
-    the stacked preview ``[Y_mr; Y_tr; B_Fy ΔU_m]`` of cycle k.
+    ``v = G r - L_y y_m - L_t y_t - L_x Δx``, the applied command ``u_r = u_r(k-1) + Δu_m + v``
+    (Eq. 25, errata), ``x(k+1) = A x + B u_r``; ``y_t`` is the model's exact tool pose.
+    ``G = big`` and ``L = [L_y (5x5), L_t (5x6), L_x (5x15)]`` (row-major) are given at
+    ``nodes`` and interpolated linearly in between; ``r_pre[k]`` is the stacked preview
+    ``[Y_mr; Y_tr; B_Fy ΔU_m]`` of cycle k.
     """
     n = r_pre.shape[0]
     n_r = r_pre.shape[1]
-    length = kin[0]
     y_t = np.empty(6)
     dx = np.empty(15)
     lk = np.empty(l_nodes.shape[1])
@@ -482,18 +489,7 @@ def _recursion(big, r_pre, l_nodes, nodes, du, a_axes, b_axes, kin, x, x_prev, u
                 acc_lo += big[lo, rr, i] * r_pre[k, i]
                 acc_hi += big[hi, rr, i] * r_pre[k, i]
             g[rr] = acc_lo * (1.0 - t) + acc_hi * t
-        a = x[3, 0] - kin[4]
-        c = x[4, 0] - kin[5]
-        sa = math.sin(a)
-        ca = math.cos(a)
-        sc = math.sin(c)
-        cc = math.cos(c)
-        y_t[0] = x[0, 0] - kin[1] + length * sa * sc
-        y_t[1] = x[1, 0] - kin[2] - length * sa * cc
-        y_t[2] = x[2, 0] - kin[3] + length * ca
-        y_t[3] = -sa * sc
-        y_t[4] = sa * cc
-        y_t[5] = -ca
+        _tool_pose_into(x[:, 0], kin, y_t)
         for q in range(5):
             for i in range(3):
                 dx[3 * q + i] = x[q, i] - x_prev[q, i]

@@ -11,9 +11,10 @@ from twin_server.interpolation.interpolator import (
     CRUISE_FRACTION,
     Interpolation,
     InterpolationSummary,
+    check_limits,
     interpolate,
 )
-from twin_server.interpolation.limits import DEFAULT_SLACK, LimitReport, check_limits
+from twin_server.interpolation.limits import DEFAULT_SLACK, LimitReport
 from twin_server.interpolation.options import InterpolationError, InterpolationOptions
 
 __all__ = [

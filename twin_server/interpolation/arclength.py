@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import BSpline
 
-from twin_server.toolpath.nurbs import Nurbs, ToolpathError
+from twin_server.toolpath.nurbs import Nurbs, ToolpathError, homogeneous, rational_derivatives
 
 Array = NDArray[np.float64]
 
@@ -52,8 +52,7 @@ class SpanPolynomials:
     @classmethod
     def of(cls, curve: Nurbs, max_order: int = 2) -> SpanPolynomials:
         """Expand ``curve`` on its knot spans, with derivatives up to ``max_order``."""
-        hom = np.column_stack([curve.points * curve.weights[:, None], curve.weights])
-        spline = BSpline(curve.knots, hom, curve.degree)
+        spline = BSpline(curve.knots, homogeneous(curve.points, curve.weights), curve.degree)
         breaks = np.unique(curve.knots)
         p = curve.degree
         # Right-continuous derivatives at a span start are its Taylor coefficients.
@@ -80,16 +79,7 @@ class SpanPolynomials:
                 acc *= dx
                 acc += row.take(idx, axis=1)
             hom.append(acc)
-        a = [h[:3] for h in hom]
-        w = [h[3] for h in hom]
-        out: list[Array] = []
-        # Quotient rule for P = A / w: P^(k) = (A^(k) - sum_{i=1..k} binom(k, i) w^(i) P^(k-i)) / w
-        for k in range(order + 1):
-            acc = a[k].copy()
-            for i in range(1, k + 1):
-                acc -= math.comb(k, i) * w[i] * out[k - i]
-            out.append(acc / w[0])
-        return out
+        return rational_derivatives([h[:3] for h in hom], [h[3] for h in hom])
 
 
 def _norm(rows: Array) -> Array:

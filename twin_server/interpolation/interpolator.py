@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 from shared.axes import AXIS_NAMES, LINEAR_AXES, N_AXES
+from shared.command_limits import rest_differences
 from shared.machine import Machine
 from shared.units import DEG_PER_RAD, MM_PER_M, UM_PER_M
 from twin_server.interpolation.arclength import ArcLengthTable
@@ -23,7 +24,6 @@ from twin_server.interpolation.limits import (
     DEFAULT_SLACK,
     LimitReport,
     check_axis_arrays,
-    differences_by_column,
 )
 from twin_server.interpolation.options import InterpolationError, InterpolationOptions
 from twin_server.interpolation.schedule import (
@@ -71,7 +71,7 @@ class InterpolationSummary:
     tip_feed_max_m_per_s, tip_acceleration_max_m_per_s2, tip_jerk_max_m_per_s3 : float
         Tool-tip peaks from finite differences.
     limits_passed : bool
-        Whether :func:`~twin_server.interpolation.check_limits` passes.
+        Whether :func:`check_limits` passes.
     repair_rounds : int
         How many times the planner lowered its limit curve before every limit held.
     """
@@ -179,16 +179,8 @@ class Interpolation:
         return (self.cycles - 1) * self.dt_s
 
     def limit_report(self, slack: float = DEFAULT_SLACK) -> LimitReport:
-        """:func:`~twin_server.interpolation.check_limits` against this interpolation's machine."""
-        return check_axis_arrays(
-            self.axes,
-            self.dt_s,
-            self.machine,
-            self.tip,
-            self.tip_acceleration_max_m_per_s2,
-            self.tip_jerk_max_m_per_s3,
-            slack,
-        )
+        """:func:`check_limits` against this interpolation's own machine."""
+        return check_limits(self, self.machine, slack)
 
     def chord_errors_m(self) -> Array:
         """Distance ``(n - 1,)`` m between each cycle's chord and the curve at mid-cycle arc length.
@@ -268,6 +260,38 @@ class Interpolation:
             "scheduled_feed_mm_per_s": (self.scheduled_feed_m_per_s[sl] * MM_PER_M).tolist(),
             "axes": axes,
         }
+
+
+def check_limits(
+    interp: Interpolation, machine: Machine, slack: float = DEFAULT_SLACK
+) -> LimitReport:
+    """Check an interpolation's axis commands and tool tip against the limits.
+
+    Parameters
+    ----------
+    interp : Interpolation
+        Its ``axes (n, 5)`` are checked against ``machine``'s per-axis velocity, acceleration and
+        jerk limits; its ``tip (n, 3)`` against the tool-tip acceleration and jerk limits it was
+        planned with.
+    machine : Machine
+        Supplies the per-axis limits.
+    slack : float
+        Relative numerical slack (default 1e-3, i.e. 0.1 %).
+
+    Returns
+    -------
+    LimitReport
+        Peaks, usage fractions and ``passed``.
+    """
+    return check_axis_arrays(
+        interp.axes,
+        interp.dt_s,
+        machine,
+        interp.tip,
+        interp.tip_acceleration_max_m_per_s2,
+        interp.tip_jerk_max_m_per_s3,
+        slack,
+    )
 
 
 class _Planner:
@@ -370,8 +394,8 @@ def _violations(axes: Array, tip: Array, dt_s: float, lim: ChannelLimits) -> tup
     violation, costs one column-wise maximum per difference.
     """
     # Raw differences of the rest-padded samples against limits times dt^k (no divisions).
-    dv, da, dj = differences_by_column(axes, 1.0)
-    _, ta, tj = differences_by_column(tip, 1.0)
+    dv, da, dj = rest_differences(axes, 1.0)
+    _, ta, tj = rest_differences(tip, 1.0)
     n = axes.shape[0]
     idx: list[IntArray] = []
     fac: list[Array] = []

@@ -1,4 +1,4 @@
-"""Limit checker: per-axis and tool-tip velocity, acceleration and jerk of an interpolation.
+"""Limit checker on plain arrays: per-axis and tool-tip velocity, acceleration and jerk.
 
 Derivatives are finite differences of the output at the cycle time, the way a drive sees the
 commands: ``v_k = (q[k+1] - q[k]) / dt``, ``a_k = (q[k+2] - 2 q[k+1] + q[k]) / dt²``,
@@ -10,37 +10,25 @@ differencing: a command that starts or stops abruptly shows up as a violation.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from shared.axes import AXIS_NAMES, N_AXES
-from shared.command_limits import REST_PAD, rest_differences
+from shared.command_limits import rest_differences
 from shared.machine import Machine
-
-if TYPE_CHECKING:
-    from twin_server.interpolation.interpolator import Interpolation
 
 Array = NDArray[np.float64]
 
 DEFAULT_SLACK = 1e-3
 """Numerical slack of the pass/fail verdict: a value passes up to ``limit * (1 + slack)``."""
 
-_PAD = REST_PAD
-
-differences_by_column = rest_differences
-"""Column-major finite differences, ``(d, n + 5)``, ``(d, n + 4)``, ``(d, n + 3)``: the one
-definition in :mod:`shared.command_limits`, shared with the command-limit check."""
-
-
-def rest_padded(x: Array) -> Array:
-    """``x (n, d)`` with three copies of its first and last row added: the rest before and after."""
-    return np.concatenate([np.repeat(x[:1], _PAD, axis=0), x, np.repeat(x[-1:], _PAD, axis=0)])
-
 
 def finite_differences(x: Array, dt_s: float) -> tuple[Array, Array, Array]:
     """Velocity, acceleration and jerk of samples ``x (n, d)`` at rest outside, by differences.
+
+    Row-major view of :func:`shared.command_limits.rest_differences` (column-major, the one
+    definition, shared with the command-limit check).
 
     Returns
     -------
@@ -51,7 +39,7 @@ def finite_differences(x: Array, dt_s: float) -> tuple[Array, Array, Array]:
     jerk : ndarray, shape (n + 3, d)
         Third differences / dt³, units of x per s³.
     """
-    v, a, j = differences_by_column(x, dt_s)
+    v, a, j = rest_differences(x, dt_s)
     return v.T, a.T, j.T
 
 
@@ -62,7 +50,7 @@ def _norms(rows: Array) -> Array:
 
 def tip_dynamics(tip_m: Array, dt_s: float) -> tuple[float, float, float]:
     """Largest tool-tip speed (m/s), acceleration norm (m/s²) and jerk norm (m/s³) of ``(n, 3)``."""
-    v, a, j = differences_by_column(tip_m, dt_s)
+    v, a, j = rest_differences(tip_m, dt_s)
     return float(_norms(v).max()), float(_norms(a).max()), float(_norms(j).max())
 
 
@@ -115,8 +103,12 @@ def check_axis_arrays(
     tip_jerk_max_m_per_s3: float = float("nan"),
     slack: float = DEFAULT_SLACK,
 ) -> LimitReport:
-    """:func:`check_limits` on plain arrays: axes ``(n, 5)`` (m, rad), tips ``(n, 3)`` m."""
-    v, a, j = differences_by_column(axes, dt_s)
+    """Check axis commands ``axes (n, 5)`` (m, rad) and tool tips ``tip_m (n, 3)`` against limits.
+
+    :func:`~twin_server.interpolation.check_limits` applies it to an interpolation; here on
+    plain arrays. The tool-tip limits are NaN (not checked) unless given.
+    """
+    v, a, j = rest_differences(axes, dt_s)
     peaks = [np.maximum(x.max(axis=1), -x.min(axis=1)) for x in (v, a, j)]
     lims = [machine.limit_array(n) for n in ("velocity_max", "acceleration_max", "jerk_max")]
     usage = [p / lim for p, lim in zip(peaks, lims, strict=True)]
@@ -165,36 +157,4 @@ def check_axis_arrays(
         tip_jerk_usage=jerk_use,
         slack=slack,
         violations=tuple(violations),
-    )
-
-
-def check_limits(
-    interp: Interpolation, machine: Machine, slack: float = DEFAULT_SLACK
-) -> LimitReport:
-    """Check an interpolation's axis commands and tool tip against the limits.
-
-    Parameters
-    ----------
-    interp : Interpolation
-        Its ``axes (n, 5)`` are checked against ``machine``'s per-axis velocity, acceleration and
-        jerk limits; its ``tip (n, 3)`` against the tool-tip acceleration and jerk limits it was
-        planned with.
-    machine : Machine
-        Supplies the per-axis limits.
-    slack : float
-        Relative numerical slack (default 1e-3, i.e. 0.1 %).
-
-    Returns
-    -------
-    LimitReport
-        Peaks, usage fractions and ``passed``.
-    """
-    return check_axis_arrays(
-        interp.axes,
-        interp.dt_s,
-        machine,
-        interp.tip,
-        interp.tip_acceleration_max_m_per_s2,
-        interp.tip_jerk_max_m_per_s3,
-        slack,
     )

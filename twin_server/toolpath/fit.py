@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import BSpline, make_interp_spline, make_lsq_spline
 
+from shared.contour import angle_between_many
 from twin_server.toolpath.model import FitReport, span_samples
 from twin_server.toolpath.nurbs import Nurbs, ToolpathError
 
@@ -34,12 +35,6 @@ _MAX_REFINEMENTS = 60
 _ORIENTATION_SAMPLES_PER_SPAN = 16
 
 
-def _angles(a: Array, b: Array) -> Array:
-    """Angles ``(m,)`` in rad between the rows of ``a`` and ``b`` ``(m, 3)`` (any lengths)."""
-    cross = np.linalg.norm(np.cross(a, b), axis=1)
-    return np.arctan2(cross, np.einsum("ij,ij->i", a, b))
-
-
 def parameterize(tips_m: Array, orientations: Array) -> Array:
     """Parameters ``(m,)`` in [0, 1] by accumulated pose distance.
 
@@ -48,7 +43,7 @@ def parameterize(tips_m: Array, orientations: Array) -> Array:
     """
     step = np.hypot(
         np.linalg.norm(np.diff(tips_m, axis=0), axis=1),
-        REORIENTATION_LENGTH_M_PER_RAD * _angles(orientations[:-1], orientations[1:]),
+        REORIENTATION_LENGTH_M_PER_RAD * angle_between_many(orientations[:-1], orientations[1:]),
     )
     u = np.concatenate([[0.0], np.cumsum(step)])
     return u / u[-1]
@@ -119,7 +114,7 @@ def fit_poses(
             break
         fitted = spline(u)
         bad = (np.linalg.norm(fitted[:, :3] - tips_m, axis=1) > tip_tolerance_m) | (
-            _angles(fitted[:, 3:], orientations) > orientation_tolerance_rad
+            angle_between_many(fitted[:, 3:], orientations) > orientation_tolerance_rad
         )
         if not np.any(bad):
             break
@@ -144,7 +139,7 @@ def fit_poses(
         tip_tolerance_m=tip_tolerance_m,
         orientation_tolerance_rad=orientation_tolerance_rad,
         tip_error_max_m=float(np.linalg.norm(fitted[:, :3] - tips_m, axis=1).max()),
-        orientation_error_max_rad=float(_angles(fitted[:, 3:], orientations).max()),
+        orientation_error_max_rad=float(angle_between_many(fitted[:, 3:], orientations).max()),
         chord_midpoint_deviation_max_m=float(np.linalg.norm(tip(u_mid) - chord_mid, axis=1).max()),
     )
     _check_report(report)
@@ -202,7 +197,7 @@ def fit_orientation(
         spline = make_lsq_spline(u, target * w_u[:, None], tip.knots, k=p, w=1.0 / w_u)
         ori = Nurbs(p, tip.knots, np.asarray(spline.c) / tip.weights[:, None], tip.weights)
         check = span_samples(tip, 2 * _ORIENTATION_SAMPLES_PER_SPAN)
-        err = _angles(ori(check), orientation_at(check))
+        err = angle_between_many(ori(check), orientation_at(check))
         bad = err > orientation_tolerance_rad
         if not np.any(bad):
             break

@@ -1,12 +1,14 @@
 """Rational B-spline curves and the dual-NURBS five-axis toolpath built from two of them.
 
 Evaluation uses ``scipy.interpolate.BSpline`` on homogeneous coordinates ``(w P, w)``; values
-and parametric derivatives follow from the quotient rule. Lengths are in m.
+and parametric derivatives follow from the quotient rule (:func:`rational_derivatives`, also used
+by the interpolator's span polynomials). Lengths are in m.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -32,6 +34,38 @@ class ToolpathError(ContourTwinError, ValueError):
     def __init__(self, message: str, *, where: str | None = None) -> None:
         super().__init__(message)
         self.where = where
+
+
+def homogeneous(points: Array, weights: Array) -> Array:
+    """Homogeneous control points ``(w P, w)`` ``(n, 4)`` of ``points (n, 3)``, ``weights (n,)``."""
+    return np.column_stack([points * weights[:, None], weights])
+
+
+def rational_derivatives(a: Sequence[Array], w: Sequence[Array]) -> list[Array]:
+    """Derivatives of a rational curve ``C = A / w`` from those of its homogeneous parts.
+
+    Parameters
+    ----------
+    a : sequence of ndarray
+        ``a[k]`` is the k-th parametric derivative of ``A = w P``, e.g. each ``(m, 3)`` or
+        ``(3, m)``.
+    w : sequence of ndarray
+        ``w[k]`` is the k-th derivative of the weight function, shaped to broadcast against
+        ``a[k]`` (``(m, 1)`` with ``(m, 3)``, ``(m,)`` with ``(3, m)``); as many as ``a``.
+
+    Returns
+    -------
+    list of ndarray
+        ``[C, C', ..., C^(K)]``, each shaped like ``a[k]``, by the quotient rule
+        ``C^(k) = (A^(k) - sum_{i=1..k} binom(k, i) w^(i) C^(k-i)) / w``.
+    """
+    out: list[Array] = []
+    for k in range(len(a)):
+        acc = a[k].copy()
+        for i in range(1, k + 1):
+            acc -= math.comb(k, i) * w[i] * out[k - i]
+        out.append(acc / w[0])
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,7 +128,7 @@ class Nurbs:
         object.__setattr__(self, "knots", kn)
         object.__setattr__(self, "points", pts)
         object.__setattr__(self, "weights", w)
-        object.__setattr__(self, "_spline", BSpline(kn, np.column_stack([pts * w[:, None], w]), p))
+        object.__setattr__(self, "_spline", BSpline(kn, homogeneous(pts, w), p))
 
     @property
     def u_range(self) -> tuple[float, float]:
@@ -106,16 +140,7 @@ class Nurbs:
         ua = np.atleast_1d(np.asarray(u, dtype=np.float64))
         spline: BSpline = self.__dict__["_spline"]
         hom = [spline(ua, nu=k) for k in range(order + 1)]  # each (m, 4)
-        a = [h[:, :3] for h in hom]
-        w = [h[:, 3:4] for h in hom]
-        out: list[Array] = []
-        # Quotient rule for C = A / w: C^(k) = (A^(k) - sum_{i=1..k} binom(k, i) w^(i) C^(k-i)) / w
-        for k in range(order + 1):
-            acc = a[k].copy()
-            for i in range(1, k + 1):
-                acc -= math.comb(k, i) * w[i] * out[k - i]
-            out.append(acc / w[0])
-        return out
+        return rational_derivatives([h[:, :3] for h in hom], [h[:, 3:4] for h in hom])
 
     def __call__(self, u: ArrayLike) -> Array:
         """Points ``(m, 3)`` at parameters ``u (m,)``."""
@@ -133,7 +158,7 @@ class Nurbs:
             raise ToolpathError(f"insert_knots: values must lie strictly inside ({lo}, {hi})")
         p = self.degree
         knots = self.knots
-        hom = np.column_stack([self.points * self.weights[:, None], self.weights])
+        hom = homogeneous(self.points, self.weights)
         for x in new:
             k = int(np.searchsorted(knots, x, side="right")) - 1  # knots[k] <= x < knots[k+1]
             i = np.arange(k - p + 1, k + 1)

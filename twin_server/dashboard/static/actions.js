@@ -2,7 +2,7 @@
 // the offending lines of the file), check a plan (predicted figures, the critical-gain warning
 // for K_ce), start a job with a compensation mode and K_ce.
 
-import { get, post, errorText, ApiError, el, fmt, shortId, localTime, limitTable } from "./api.js";
+import { get, post, errorText, ApiError, el, fmt, shortId, localTime, limitTable, ViewLife } from "./api.js";
 
 const PLAN_POLL_MS = 400;
 const EXCERPT_LINES = 3; // lines shown around an offending G-code line
@@ -26,20 +26,10 @@ function excerpt(text, line) {
 }
 
 export function mountToolpaths(main, ctx) {
-  const aborter = new AbortController();
-  const signal = aborter.signal;
-  let stopped = false;
-  const timers = new Set();
+  const life = new ViewLife();
+  const signal = life.signal;
   let toolpaths = [];
   let checked = null; // {plan, toolpathId, mpcc, kce}
-
-  const later = (fn, ms) => {
-    const t = setTimeout(() => {
-      timers.delete(t);
-      if (!stopped) fn();
-    }, ms);
-    timers.add(t);
-  };
 
   // ------------------------------------------------------------------ upload
   const file = el("input", { type: "file", id: "upload-file", name: "file", accept: ".json,.nc,.ngc,.gcode,.tap,.cnc,.mpf,.txt", required: true });
@@ -157,11 +147,11 @@ export function mountToolpaths(main, ctx) {
   async function loadToolpaths(select) {
     try {
       toolpaths = await get("/toolpaths", { signal });
-      if (stopped) return;
+      if (life.stopped) return;
       renderToolpaths();
       if (select) tpSel.value = select;
     } catch (err) {
-      if (!stopped && err?.name !== "AbortError") startResult.replaceChildren(el("p", { class: "error" }, errorText(err)));
+      if (!life.quiet(err)) startResult.replaceChildren(el("p", { class: "error" }, errorText(err)));
     }
   }
 
@@ -226,12 +216,12 @@ export function mountToolpaths(main, ctx) {
   async function pollPlan(id) {
     try {
       const p = await get(`/plans/${id}`, { signal });
-      if (stopped) return;
+      if (life.stopped) return;
       renderPlan(p);
       if (checked?.plan.id === id) checked.plan = p;
-      if (p.state !== "done" && p.state !== "failed") later(() => pollPlan(id), PLAN_POLL_MS);
+      if (p.state !== "done" && p.state !== "failed") life.later(() => pollPlan(id), PLAN_POLL_MS);
     } catch (err) {
-      if (!stopped && err?.name !== "AbortError") planResult.replaceChildren(el("p", { class: "error" }, errorText(err)));
+      if (!life.quiet(err)) planResult.replaceChildren(el("p", { class: "error" }, errorText(err)));
     }
   }
 
@@ -282,9 +272,5 @@ export function mountToolpaths(main, ctx) {
   });
 
   loadToolpaths();
-  return () => {
-    stopped = true;
-    aborter.abort();
-    for (const t of timers) clearTimeout(t);
-  };
+  return () => life.stop();
 }

@@ -1,4 +1,5 @@
-// The twin server's REST API (same origin only), error bodies, and display formatting.
+// The twin server's REST API (same origin only), error bodies, display formatting, and the
+// lifetime of a mounted view (its requests and timers): the helpers every view shares.
 
 export const API = "/api/v1";
 const TOKEN_KEY = "contour-twin.api-token";
@@ -112,6 +113,62 @@ export function el(tag, attrs = {}, ...children) {
 }
 
 export const TERMINAL = new Set(["done", "failed", "cancelled"]);
+
+/** Toolpath names by id, for labels; a failed request leaves the map empty (names are cosmetic). */
+export async function toolpathNames(signal) {
+  const names = new Map();
+  try {
+    for (const t of await get("/toolpaths", { signal })) names.set(t.id, t.name);
+  } catch {
+    /* names are cosmetic */
+  }
+  return names;
+}
+
+// ---------------------------------------------------------------------------- view lifetime
+/**
+ * What a mounted view owns until it is unmounted: the AbortSignal of its requests and its
+ * timers. `later(fn, ms)` runs `fn` only if the view is still mounted by then; `stop()`, called
+ * by the view's unmount function, aborts the requests and clears the timers.
+ */
+export class ViewLife {
+  constructor() {
+    this.aborter = new AbortController();
+    this.timers = new Set();
+    this.stopped = false;
+  }
+
+  get signal() {
+    return this.aborter.signal;
+  }
+
+  /** Run `fn` after `ms` unless the view is gone; returns the timer for `cancel`. */
+  later(fn, ms) {
+    const t = setTimeout(() => {
+      this.timers.delete(t);
+      if (!this.stopped) fn();
+    }, ms);
+    this.timers.add(t);
+    return t;
+  }
+
+  cancel(t) {
+    clearTimeout(t);
+    this.timers.delete(t);
+  }
+
+  /** Whether `err` only says the view went away (unmounted, request aborted): show nothing. */
+  quiet(err) {
+    return this.stopped || err?.name === "AbortError";
+  }
+
+  stop() {
+    this.stopped = true;
+    this.aborter.abort();
+    for (const t of this.timers) clearTimeout(t);
+    this.timers.clear();
+  }
+}
 
 /** A ratio up to 1 + this counts as within its limit (shared/command_limits.py USAGE_SLACK). */
 const LIMIT_SLACK = 1e-6;

@@ -51,6 +51,47 @@ function followWidth(u, el, height) {
 const valueFmt = (digits, unit) => (u, v) => (v === null || v === undefined ? "–" : `${v.toFixed(digits)} ${unit}`);
 
 /**
+ * uPlot options shared by both chart kinds: the x scale and axis, one y scale and axis per entry
+ * of `scales` ({key: {label, side}}), and a series per entry of `series` ({label, unit, digits,
+ * scale, color}, plus `extra(s)` of the chart kind).
+ */
+function chartOptions(el, { title, height, xSeries, xAxisLabel, time, scales, axisSize, series, digits, extra }) {
+  const scaleOpts = { x: { time } };
+  const axes = [{ label: xAxisLabel, labelSize: 18 }];
+  for (const [key, s] of Object.entries(scales)) {
+    scaleOpts[key] = { auto: true };
+    axes.push({ scale: key, label: s.label, side: s.side ?? 3, grid: { show: (s.side ?? 3) === 3 }, size: axisSize });
+  }
+  return {
+    title,
+    width: widthOf(el),
+    height,
+    scales: scaleOpts,
+    series: [
+      xSeries,
+      ...series.map((s) => ({ label: `${s.label} (${s.unit})`, scale: s.scale, stroke: s.color, value: valueFmt(s.digits ?? digits, s.unit), ...extra(s) })),
+    ],
+    axes,
+    legend: { live: true },
+  };
+}
+
+/** A uPlot in `el`, as wide as it and listed in `registry` as `name`; destroy() undoes all. */
+function mountPlot(el, name, opts, data) {
+  const u = new window.uPlot(opts, data, el);
+  const unfollow = followWidth(u, el, opts.height);
+  registry.set(name, u);
+  return {
+    u,
+    destroy() {
+      unfollow();
+      registry.delete(name);
+      u.destroy();
+    },
+  };
+}
+
+/**
  * A scrolling time chart of the last `windowS` seconds, wall-clock x axis.
  *
  * Memory is bounded: each series holds at most `capacity` points (oldest dropped in chunks)
@@ -68,35 +109,21 @@ export class StripChart {
     this.height = height;
     this.xs = [];
     this.ys = series.map(() => []);
-    const axes = [{ label: "time (local clock)", labelSize: 18 }];
-    const scaleOpts = { x: { time: true } };
-    for (const [key, s] of Object.entries(scales)) {
-      scaleOpts[key] = { auto: true };
-      axes.push({ scale: key, label: s.label, side: s.side ?? 3, grid: { show: (s.side ?? 3) === 3 }, size: 70 });
-    }
-    const opts = {
+    const opts = chartOptions(el, {
       title,
-      width: widthOf(el),
       height,
-      scales: scaleOpts,
-      series: [
-        { label: "time", value: "{HH}:{mm}:{ss}" },
-        ...series.map((s) => ({
-          label: `${s.label} (${s.unit})`,
-          scale: s.scale,
-          stroke: s.color,
-          width: 1.5,
-          value: valueFmt(s.digits ?? 2, s.unit),
-          spanGaps: false,
-        })),
-      ],
-      axes,
-      legend: { live: true },
-      cursor: { drag: { x: false, y: false } },
-    };
-    this.u = new window.uPlot(opts, [this.xs, ...this.ys], el);
-    this.unfollow = followWidth(this.u, el, height);
-    registry.set(name, this.u);
+      xSeries: { label: "time", value: "{HH}:{mm}:{ss}" },
+      xAxisLabel: "time (local clock)",
+      time: true,
+      scales,
+      axisSize: 70,
+      series,
+      digits: 2,
+      extra: () => ({ width: 1.5, spanGaps: false }),
+    });
+    opts.cursor = { drag: { x: false, y: false } };
+    this.plot = mountPlot(el, name, opts, [this.xs, ...this.ys]);
+    this.u = this.plot.u;
   }
 
   /** Append one point at `tS` (unix seconds); `values` one per series (null = gap). */
@@ -127,9 +154,7 @@ export class StripChart {
   }
 
   destroy() {
-    this.unfollow();
-    registry.delete(this.name);
-    this.u.destroy();
+    this.plot.destroy();
   }
 }
 
@@ -138,45 +163,25 @@ export class StripChart {
  * series: [{label, unit, digits, color, scale, dash}], scales: {key: {label, side}}.
  */
 export function lineChart(el, name, { title, xLabel, x, series, scales, height = 240 }) {
-  const scaleOpts = { x: { time: false } };
-  const axes = [{ label: xLabel, labelSize: 18 }];
-  for (const [key, s] of Object.entries(scales)) {
-    scaleOpts[key] = { auto: true };
-    axes.push({ scale: key, label: s.label, side: s.side ?? 3, grid: { show: (s.side ?? 3) === 3 }, size: 75 });
-  }
-  const opts = {
+  const opts = chartOptions(el, {
     title,
-    width: widthOf(el),
     height,
-    scales: scaleOpts,
-    series: [
-      { label: xLabel, value: (u, v) => (v === null || v === undefined ? "–" : v.toFixed(3)) },
-      ...series.map((s) => ({
-        label: `${s.label} (${s.unit})`,
-        scale: s.scale,
-        stroke: s.color,
-        width: s.width ?? 1.5,
-        dash: s.dash,
-        value: valueFmt(s.digits ?? 3, s.unit),
-        spanGaps: true,
-      })),
-    ],
-    axes,
-    legend: { live: true },
-  };
-  const u = new window.uPlot(opts, [x, ...series.map((s) => s.data)], el);
-  const unfollow = followWidth(u, el, height);
-  registry.set(name, u);
+    xSeries: { label: xLabel, value: (u, v) => (v === null || v === undefined ? "–" : v.toFixed(3)) },
+    xAxisLabel: xLabel,
+    time: false,
+    scales,
+    axisSize: 75,
+    series,
+    digits: 3,
+    extra: (s) => ({ width: s.width ?? 1.5, dash: s.dash, spanGaps: true }),
+  });
+  const plot = mountPlot(el, name, opts, [x, ...series.map((s) => s.data)]);
   return {
-    u,
+    u: plot.u,
     setData(xs, ys) {
-      u.setData([xs, ...ys]);
+      plot.u.setData([xs, ...ys]);
     },
-    destroy() {
-      unfollow();
-      registry.delete(name);
-      u.destroy();
-    },
+    destroy: plot.destroy,
   };
 }
 

@@ -2,18 +2,16 @@
 // over time of each job on shared axes, the actual paths overlaid, and the headline figures with
 // the reduction against the uncompensated run. New finished jobs appear as they complete.
 
-import { get, errorText, el, fmt, shortId, modeLabel, localTime } from "./api.js";
+import { get, errorText, el, fmt, shortId, modeLabel, localTime, toolpathNames, ViewLife } from "./api.js";
 import { lineChart, joinTables, plot, exaggerated, gainSelect, gainOf, COLORS } from "./charts.js";
-import { toolpathNames } from "./jobs.js";
 
 const REFRESH_MS = 3000;
 const MAX_SHOWN = 6;
 const TRACE_POINTS = 1500;
 
 export function mountCompare(main, ctx, toolpathId) {
-  const aborter = new AbortController();
-  const signal = aborter.signal;
-  let stopped = false;
+  const life = new ViewLife();
+  const signal = life.signal;
   let timer = null;
   let names = new Map();
   let tp = toolpathId;
@@ -141,7 +139,7 @@ export function mountCompare(main, ctx, toolpathId) {
         );
       }
     }
-    if ((await ctx.plotly()) && !stopped) {
+    if ((await ctx.plotly()) && !life.stopped) {
       const g = gainOf(gain, withData.map((j) => traces.get(j.id)));
       const first = traces.get(withData[0].id);
       const data = [{ type: "scatter", mode: "lines", x: first.tip_ref_mm[0], y: first.tip_ref_mm[1], name: "planned", line: { color: "#777", width: 1 } }];
@@ -164,17 +162,17 @@ export function mountCompare(main, ctx, toolpathId) {
     for (const id of [...traces.keys()]) if (!chosen.has(id)) traces.delete(id);
     for (const j of shown) {
       if (!traces.has(j.id)) traces.set(j.id, await get(`/jobs/${j.id}/trace?max_points=${TRACE_POINTS}`, { signal }));
-      if (stopped) return;
+      if (life.stopped) return;
     }
     renderTable(shown);
     await draw(shown);
   }
 
   async function refresh() {
-    clearTimeout(timer);
+    life.cancel(timer);
     try {
       const all = await get("/jobs?limit=1000", { signal });
-      if (stopped) return;
+      if (life.stopped) return;
       if (!tp) tp = all.find((j) => j.state === "done" && j.toolpath_id)?.toolpath_id ?? null;
       const ids = new Set(all.map((j) => j.toolpath_id).filter(Boolean));
       if (tp) ids.add(tp);
@@ -195,9 +193,9 @@ export function mountCompare(main, ctx, toolpathId) {
         msg.textContent = "";
       }
     } catch (err) {
-      if (!stopped && err?.name !== "AbortError") msg.textContent = errorText(err);
+      if (!life.quiet(err)) msg.textContent = errorText(err);
     }
-    if (!stopped) timer = setTimeout(refresh, REFRESH_MS);
+    if (!life.stopped) timer = life.later(refresh, REFRESH_MS);
   }
 
   gain.addEventListener("change", () => draw(jobs.filter((j) => chosen.has(j.id))));
@@ -206,9 +204,7 @@ export function mountCompare(main, ctx, toolpathId) {
     refresh();
   });
   return () => {
-    stopped = true;
-    clearTimeout(timer);
-    aborter.abort();
+    life.stop();
     for (const c of charts) c.destroy();
     if (window.Plotly) window.Plotly.purge(overlay);
   };

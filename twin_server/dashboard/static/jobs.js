@@ -2,7 +2,7 @@
 // (top and side view, 3-D with WebGL), contour error along the path and over time, and per
 // axis the command, pre-compensated command, applied command and measured position.
 
-import { get, post, errorText, el, fmt, shortId, modeLabel, localTime, TERMINAL, limitTable } from "./api.js";
+import { get, post, errorText, el, fmt, shortId, modeLabel, localTime, TERMINAL, limitTable, toolpathNames, ViewLife } from "./api.js";
 import { lineChart, plot, webglAvailable, exaggerated, gainSelect, gainOf } from "./charts.js";
 
 const LIST_REFRESH_MS = 2000;
@@ -12,16 +12,6 @@ const TRACE_POINTS = 2000;
 const PLANNED_POINTS = 2000;
 const ROLE_COLORS = { command: "#8c959f", precomp: "#8250df", applied: "#bc4c00", measured: "#0969da" };
 
-export async function toolpathNames(signal) {
-  const names = new Map();
-  try {
-    for (const t of await get("/toolpaths", { signal })) names.set(t.id, t.name);
-  } catch {
-    /* names are cosmetic */
-  }
-  return names;
-}
-
 function stateBadge(state) {
   const cls = state === "done" ? "ok" : state === "failed" ? "bad" : state === "cancelled" ? "warn" : "busy";
   return el("span", { class: `badge ${cls}`, "data-state": state }, state);
@@ -29,8 +19,7 @@ function stateBadge(state) {
 
 // ---------------------------------------------------------------------------- list
 export function mountJobs(main, ctx) {
-  const aborter = new AbortController();
-  let stopped = false;
+  const life = new ViewLife();
   let timer = null;
   let names = new Map();
   const tbody = el("tbody");
@@ -63,10 +52,10 @@ export function mountJobs(main, ctx) {
   main.append(section);
 
   async function refresh() {
-    clearTimeout(timer);
+    life.cancel(timer);
     try {
-      const jobs = await get("/jobs?limit=200", { signal: aborter.signal });
-      if (stopped) return;
+      const jobs = await get("/jobs?limit=200", { signal: life.signal });
+      if (life.stopped) return;
       const want = filter.value;
       const rows = jobs
         .filter((j) => !want || j.toolpath_id === want)
@@ -97,20 +86,16 @@ export function mountJobs(main, ctx) {
       for (const t of seen) if (!have.has(t)) filter.append(el("option", { value: t }, names.get(t) ?? shortId(t)));
       msg.textContent = "";
     } catch (err) {
-      if (!stopped && err?.name !== "AbortError") msg.textContent = errorText(err);
+      if (!life.quiet(err)) msg.textContent = errorText(err);
     }
-    if (!stopped) timer = setTimeout(refresh, LIST_REFRESH_MS);
+    if (!life.stopped) timer = life.later(refresh, LIST_REFRESH_MS);
   }
 
-  toolpathNames(aborter.signal).then((n) => {
+  toolpathNames(life.signal).then((n) => {
     names = n;
     refresh();
   });
-  return () => {
-    stopped = true;
-    clearTimeout(timer);
-    aborter.abort();
-  };
+  return () => life.stop();
 }
 
 // ---------------------------------------------------------------------------- job page
@@ -150,10 +135,8 @@ function figuresTable(report) {
 }
 
 export function mountJob(main, ctx, jobId) {
-  const aborter = new AbortController();
-  const signal = aborter.signal;
-  let stopped = false;
-  const timers = new Set();
+  const life = new ViewLife();
+  const signal = life.signal;
   let job = null;
   let plan = null;
   let planned = null;
@@ -207,14 +190,6 @@ export function mountJob(main, ctx, jobId) {
     axesBox,
   );
   main.append(section);
-
-  function later(fn, ms) {
-    const t = setTimeout(() => {
-      timers.delete(t);
-      if (!stopped) fn();
-    }, ms);
-    timers.add(t);
-  }
 
   function renderInfo(names) {
     const row = (k, v) => [el("dt", {}, k), el("dd", {}, v)];
@@ -281,7 +256,7 @@ export function mountJob(main, ctx, jobId) {
   }
 
   async function drawPaths() {
-    if (!trace?.count || !(await ctx.plotly()) || stopped) return;
+    if (!trace?.count || !(await ctx.plotly()) || life.stopped) return;
     const common = { height: 420, legend: { orientation: "h", y: -0.2 } };
     const g = gainOf(gain, [trace]);
     plot(top, pathTraces([0, 1], g), { ...common, title: { text: "Top view (X–Y)" }, xaxis: { title: { text: "X (mm)" } }, yaxis: { title: { text: "Y (mm)" }, scaleanchor: "x" } });
@@ -374,7 +349,7 @@ export function mountJob(main, ctx, jobId) {
   async function refresh() {
     try {
       job = await get(`/jobs/${jobId}`, { signal });
-      if (stopped) return;
+      if (life.stopped) return;
       renderInfo(names);
       if (job.plan_id && (!plan || plan.state !== "done" || plan.id !== job.plan_id)) {
         plan = await get(`/plans/${job.plan_id}`, { signal });
@@ -389,18 +364,18 @@ export function mountJob(main, ctx, jobId) {
       if (plan?.state === "done" && (due || (terminal && trace?.state !== job.state))) {
         traceMs = performance.now();
         trace = await get(`/jobs/${jobId}/trace?max_points=${TRACE_POINTS}`, { signal });
-        if (stopped) return;
+        if (life.stopped) return;
         redrawAll();
         section.dataset.traceState = trace.state; // what the plots show, for tests
         section.dataset.traceSamples = String(trace.samples ?? 0);
       }
       msg.textContent = "";
       const settled = terminal && (plan?.state !== "done" || trace?.state === job.state);
-      if (!settled) later(refresh, JOB_REFRESH_MS);
+      if (!settled) life.later(refresh, JOB_REFRESH_MS);
     } catch (err) {
-      if (stopped || err?.name === "AbortError") return;
+      if (life.quiet(err)) return;
       msg.textContent = errorText(err);
-      if (err?.status !== 404) later(refresh, 3 * JOB_REFRESH_MS);
+      if (err?.status !== 404) life.later(refresh, 3 * JOB_REFRESH_MS);
     }
   }
 
@@ -427,9 +402,7 @@ export function mountJob(main, ctx, jobId) {
     refresh();
   });
   return () => {
-    stopped = true;
-    aborter.abort();
-    for (const t of timers) clearTimeout(t);
+    life.stop();
     contourChart?.destroy();
     for (const c of axisCharts) c.destroy();
     if (window.Plotly) for (const p of [top, side, view3d]) window.Plotly.purge(p);

@@ -3,7 +3,7 @@
 // the contour error (from the status) and the axis following error (from the running job's
 // samples). Every update rewrites fixed elements; the charts hold bounded buffers.
 
-import { get, post, errorText, el, fmt, shortId, modeLabel } from "./api.js";
+import { get, post, errorText, el, fmt, shortId, modeLabel, ViewLife } from "./api.js";
 import { StripChart, AXIS_COLORS } from "./charts.js";
 
 const POLL_MS = 100;
@@ -135,9 +135,7 @@ export function mountMachine(main, ctx, machineId) {
   const [contourChart, feLinear, feRotary] = charts;
 
   // ------------------------------------------------------------------ state
-  let stopped = false;
-  const timers = new Set();
-  const aborter = new AbortController();
+  const life = new ViewLife();
   let lastOkMs = 0;
   let lastVersion = -1;
   let jobId = null;
@@ -148,14 +146,6 @@ export function mountMachine(main, ctx, machineId) {
   let samplesBusy = false;
   let lastSamplesMs = 0;
   let announced = "";
-
-  function later(fn, ms) {
-    const t = setTimeout(() => {
-      timers.delete(t);
-      if (!stopped) fn();
-    }, ms);
-    timers.add(t);
-  }
 
   function announce(text) {
     if (text !== announced) {
@@ -228,11 +218,11 @@ export function mountMachine(main, ctx, machineId) {
 
   async function fetchJob(id) {
     try {
-      job = await get(`/jobs/${id}`, { signal: aborter.signal });
+      job = await get(`/jobs/${id}`, { signal: life.signal });
       jobFetchedMs = performance.now();
       renderJob();
     } catch (err) {
-      if (!stopped) f.actionMsg.textContent = `job ${shortId(id)}: ${errorText(err)}`;
+      if (!life.stopped) f.actionMsg.textContent = `job ${shortId(id)}: ${errorText(err)}`;
     }
   }
 
@@ -253,8 +243,8 @@ export function mountMachine(main, ctx, machineId) {
         sampleCursor = Math.max(0, head - MAX_SAMPLE_BACKLOG);
       }
       const from = sampleCursor;
-      const r = await get(`/jobs/${id}/samples?from=${from}&to=${from + MAX_SAMPLE_BACKLOG}&fields=nCycle,fAxisApplied,fAxisAct`, { signal: aborter.signal });
-      if (stopped || id !== jobId || !r.count) return;
+      const r = await get(`/jobs/${id}/samples?from=${from}&to=${from + MAX_SAMPLE_BACKLOG}&fields=nCycle,fAxisApplied,fAxisAct`, { signal: life.signal });
+      if (life.stopped || id !== jobId || !r.count) return;
       const cyc = r.data.nCycle;
       const app = r.data.fAxisApplied;
       const act = r.data.fAxisAct;
@@ -277,7 +267,7 @@ export function mountMachine(main, ctx, machineId) {
         [...LINEAR, ...ROTARY].forEach((a, k) => (f[`fe${a}`].textContent = latest[k].toFixed(k < 3 ? 2 : 3)));
       }
     } catch (err) {
-      if (!stopped && err?.name !== "AbortError") f.actionMsg.textContent = `samples: ${errorText(err)}`;
+      if (!life.quiet(err)) f.actionMsg.textContent = `samples: ${errorText(err)}`;
     } finally {
       samplesBusy = false;
     }
@@ -310,10 +300,10 @@ export function mountMachine(main, ctx, machineId) {
   async function poll() {
     due += POLL_MS;
     try {
-      const doc = await get(`/machines/${encodeURIComponent(id)}/status`, { timeoutMs: 2000, signal: aborter.signal });
-      if (!stopped) onStatus(doc);
+      const doc = await get(`/machines/${encodeURIComponent(id)}/status`, { timeoutMs: 2000, signal: life.signal });
+      if (!life.stopped) onStatus(doc);
     } catch (err) {
-      if (stopped || err?.name === "AbortError") return;
+      if (life.quiet(err)) return;
       ctx.stats.statusErrors += 1;
       setStale(true, "server unreachable");
       f.linkError.textContent = errorText(err);
@@ -321,7 +311,7 @@ export function mountMachine(main, ctx, machineId) {
     }
     const now = performance.now();
     if (now - due > 1000) due = now; // fell far behind (server stalled): re-anchor, no burst
-    later(poll, Math.max(0, due - now));
+    life.later(poll, Math.max(0, due - now));
   }
 
   // The client's own staleness check: no answer at all for a while.
@@ -347,10 +337,10 @@ export function mountMachine(main, ctx, machineId) {
   });
 
   // the most recent job of this machine, for the "last job" line
-  get("/jobs?limit=20", { signal: aborter.signal })
+  get("/jobs?limit=20", { signal: life.signal })
     .then((jobs) => {
       const last = jobs.find((j) => j.machine_id === id);
-      if (last && !jobId && !stopped) {
+      if (last && !jobId && !life.stopped) {
         job = last;
         renderJob();
       }
@@ -359,9 +349,7 @@ export function mountMachine(main, ctx, machineId) {
 
   poll();
   return () => {
-    stopped = true;
-    aborter.abort();
-    for (const t of timers) clearTimeout(t);
+    life.stop();
     clearInterval(watchdog);
     for (const c of charts) c.destroy();
   };
