@@ -43,7 +43,7 @@ from twin_server.interpolation import (  # noqa: E402
     check_limits,
     interpolate,
 )
-from twin_server.interpolation.schedule import pose_many, start_c_reference  # noqa: E402
+from twin_server.interpolation.schedule import PathGrid, PoseEvaluator  # noqa: E402
 from twin_server.toolpath import (  # noqa: E402
     DualNurbsPath,
     Nurbs,
@@ -81,10 +81,21 @@ def time_optimal_bound_s(
 ) -> float:
     """TOPP-RA minimum time of ``path`` under velocity/acceleration limits only, s."""
     table = ArcLengthTable.build(path.tip, opts.table_step_m)
+    evaluator = PoseEvaluator.build(path)
+    # The axes as the interpolator commands them (C planned near the singularity).
+    grid = PathGrid.sample(
+        path,
+        evaluator,
+        table,
+        machine.kinematics,
+        opts.grid_step_m,
+        opts.singularity_cone_rad,
+        opts.orientation_tolerance_rad,
+    )
     n = int(np.ceil(table.length_m / BOUND_STEP_M))
     s = np.linspace(0.0, table.length_m, n + 1)
-    tip, ori = pose_many(path, table.u_of_s(s))
-    q = machine.kinematics.inverse_many(tip, ori, start_c_reference(path, machine.kinematics))
+    tip, ori = evaluator.pose(table.u_of_s(s))
+    q = grid.rotary.axes(s, tip, ori)
     # Joints: X, Y, Z, A, C, then s itself (its velocity is the path speed) and the tip x, y, z.
     way = np.column_stack([q, s, tip])
     spline = toppra.SplineInterpolator(s, way)
@@ -124,6 +135,65 @@ def time_optimal_bound_s(
     return float(np.sum(2.0 * np.diff(grid_s) / (sd[:-1] + sd[1:])))
 
 
+def random_path(seed: int, kind: str, n: int = 10) -> DualNurbsPath:
+    """A seeded random dual NURBS: random-walk tip (~10 mm steps), tilting and turning tool.
+
+    ``kind``: ``"tilted"`` (tilt 0.05-0.6 rad, either sign: passes near A = 0 where the sign
+    changes), ``"start-vertical"`` (the first pose along the C axis), ``"near"`` (passes within
+    0.5-5 mrad of the C axis) or ``"through"`` (the orientation passes exactly through it: the tilt
+    stays in one plane and changes sign). Feed 10-250 mm/s.
+    """
+    rng = np.random.default_rng(seed)
+    tips = np.cumsum(rng.normal(scale=0.01, size=(n, 3)), axis=0)
+    tilt = rng.uniform(0.05, 0.6, n) * rng.choice([-1.0, 1.0], n)
+    azimuth = np.cumsum(rng.normal(scale=0.5, size=n))
+    if kind == "start-vertical":
+        tilt[0] = 0.0
+    elif kind == "through":
+        azimuth[:] = azimuth[0]
+        tilt = np.linspace(-1.0, 1.0, n) * rng.uniform(0.1, 0.5) + rng.normal(scale=0.05, size=n)
+    oris = np.stack(
+        [np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), -np.cos(tilt)], axis=1
+    )
+    if kind == "near":
+        # Shift the tilt vectors so that their curve passes at a small distance from the axis.
+        k = n // 2
+        offset = oris[k, :2] - rng.uniform(5e-4, 5e-3) * np.array([1.0, 0.0])
+        oris[:, :2] -= offset
+        oris /= np.linalg.norm(oris, axis=1)[:, None]
+    feed = float(rng.uniform(0.01, 0.25))
+    x = np.linspace(0.0, 1.0, n)
+    bt = make_interp_spline(x, tips, k=3)
+    bo = make_interp_spline(x, oris, k=3)
+    return DualNurbsPath(Nurbs(3, bt.t, bt.c), Nurbs(3, bo.t, bo.c), OrientationForm.VECTOR, feed)
+
+
+RANDOM_KINDS = ("tilted", "start-vertical", "near", "through")
+
+
+def random_ratios(machine: Machine, count: int) -> tuple[list[float], int, int, float]:
+    """Time ratios of ``count`` seeded random paths, failures, limit failures, deviation max."""
+    opts = InterpolationOptions()
+    ratios: list[float] = []
+    failed = limit_failed = 0
+    deviation = 0.0
+    for seed in range(count):
+        kind = RANDOM_KINDS[seed % len(RANDOM_KINDS)]
+        path = random_path(seed, kind)
+        try:
+            res = interpolate(path, machine, opts)
+        except Exception as exc:  # reported and counted, not raised
+            print(f"  random {seed} ({kind}): {type(exc).__name__}: {exc}")
+            failed += 1
+            continue
+        if not check_limits(res, machine).passed:
+            limit_failed += 1
+        deviation = max(deviation, float(res.orientation_deviation_rad.max()))
+        bound = time_optimal_bound_s(path, machine, opts)
+        ratios.append(res.duration_s / bound)
+    return ratios, failed, limit_failed, deviation
+
+
 def timed(
     path: DualNurbsPath, machine: Machine, repeats: int
 ) -> tuple[float, float, Interpolation]:
@@ -142,6 +212,9 @@ def timed(
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per path (median)")
+    parser.add_argument(
+        "--random", type=int, default=100, help="seeded random dual-NURBS paths (0: none)"
+    )
     args = parser.parse_args(argv)
     toppra.setup_logging("WARNING")
     machine = load_machine(MACHINE)
@@ -196,16 +269,30 @@ def main(argv: list[str] | None = None) -> int:
         f"throughput on the 100 s path: {long_rate:,.0f} cycles per s of wall time "
         f"({long_cpu_rate:,.0f} per s of process CPU time; target 1,000,000)"
     )
-    print("ratio = interpolated time / TOPP-RA velocity+acceleration bound (target <= 1.25)")
-    print(
-        json.dumps(
-            {
-                "cycles_per_s": round(long_rate),
-                "cycles_per_cpu_s": round(long_cpu_rate),
-                "time_ratio": ratios,
-            }
+    print("ratio = interpolated time / TOPP-RA velocity+acceleration bound (target <= 1.10)")
+    report: dict[str, object] = {
+        "cycles_per_s": round(long_rate),
+        "cycles_per_cpu_s": round(long_cpu_rate),
+        "time_ratio": ratios,
+    }
+    if args.random > 0:
+        rr, failed, limit_failed, dev = random_ratios(machine, args.random)
+        arr = np.asarray(rr)
+        print(
+            f"{args.random} random paths: {failed} without a schedule, {limit_failed} over a "
+            f"limit; ratio median {np.median(arr):.4f}, p90 {np.quantile(arr, 0.9):.4f}, "
+            f"max {arr.max():.4f}; orientation deviation max {dev * 1e3:.4f} mrad"
         )
-    )
+        report.update(
+            random_paths=args.random,
+            random_failed=failed,
+            random_limit_failed=limit_failed,
+            random_time_ratio_median=round(float(np.median(arr)), 4),
+            random_time_ratio_p90=round(float(np.quantile(arr, 0.9)), 4),
+            random_time_ratio_max=round(float(arr.max()), 4),
+            orientation_deviation_max_mrad=round(dev * 1e3, 4),
+        )
+    print(json.dumps(report))
     return 0
 
 

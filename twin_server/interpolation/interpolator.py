@@ -31,12 +31,14 @@ from twin_server.interpolation.schedule import (
     PathGrid,
     PoseEvaluator,
     acceleration_scans,
+    binding_limit,
     erode,
     jerk_filter,
     limit_curve,
     sample_in_time,
     tangential_bound,
 )
+from twin_server.interpolation.singularity import deviation_rad
 from twin_server.toolpath.nurbs import DualNurbsPath
 
 Array = NDArray[np.float64]
@@ -74,6 +76,9 @@ class InterpolationSummary:
         Whether :func:`check_limits` passes.
     repair_rounds : int
         How many times the planner lowered its limit curve before every limit held.
+    orientation_deviation_max_rad : float
+        Largest angle between the commanded and the programmed tool orientation, rad (non-zero
+        only near the rotary singularity, at most ``orientation_tolerance_rad``).
     """
 
     cycles: int
@@ -89,6 +94,7 @@ class InterpolationSummary:
     tip_jerk_max_m_per_s3: float
     limits_passed: bool
     repair_rounds: int
+    orientation_deviation_max_rad: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able figures in display units: mm, mm/s, µm, %."""
@@ -112,6 +118,7 @@ class InterpolationSummary:
             "tip_jerk_max_mm_per_s3": round(self.tip_jerk_max_m_per_s3 * MM_PER_M, 3),
             "limits_passed": self.limits_passed,
             "repair_rounds": self.repair_rounds,
+            "orientation_deviation_max_mrad": round(self.orientation_deviation_max_rad * 1e3, 6),
         }
 
 
@@ -130,7 +137,9 @@ class Interpolation:
     tip : ndarray, shape (n, 3)
         Tool tip, m.
     orientation : ndarray, shape (n, 3)
-        Unit tool orientation (tip towards pivot).
+        Unit tool orientation (tip towards pivot) as commanded: the orientation of :attr:`axes`,
+        which near the rotary singularity may deviate from the programmed one by up to
+        ``options.orientation_tolerance_rad`` (contour errors are measured against this one).
     feed_m_per_s : ndarray, shape (n,)
         Realised feed ``|tip[k+1] - tip[k]| / dt``, m/s; 0 in the last row.
     scheduled_feed_m_per_s : ndarray, shape (n,)
@@ -150,6 +159,10 @@ class Interpolation:
         Tool-tip limits the plan respected (options or machine defaults).
     repair_rounds : int
         Repair rounds the planner needed.
+    programmed_orientation : ndarray, shape (n, 3)
+        The toolpath's own unit orientation at each cycle.
+    orientation_deviation_rad : ndarray, shape (n,)
+        Angle between :attr:`orientation` and :attr:`programmed_orientation`, rad.
     """
 
     dt_s: float
@@ -167,6 +180,8 @@ class Interpolation:
     tip_acceleration_max_m_per_s2: float
     tip_jerk_max_m_per_s3: float
     repair_rounds: int
+    programmed_orientation: Array
+    orientation_deviation_rad: Array
 
     @property
     def cycles(self) -> int:
@@ -228,6 +243,7 @@ class Interpolation:
             tip_jerk_max_m_per_s3=rep.tip_jerk_max_m_per_s3,
             limits_passed=rep.passed,
             repair_rounds=self.repair_rounds,
+            orientation_deviation_max_rad=float(self.orientation_deviation_rad.max()),
         )
 
     def to_dict(self, every: int = 1) -> dict[str, Any]:
@@ -386,8 +402,32 @@ def _channel_limits(
     )
 
 
-def _violations(axes: Array, tip: Array, dt_s: float, lim: ChannelLimits) -> tuple[IntArray, Array]:
-    """Cycles ``(m,)`` near which a limit is exceeded and the factor ``(m,)`` the speed must drop.
+@dataclass(frozen=True, slots=True)
+class _Breach:
+    """The worst limit breach of one planned profile: what, where, by how much."""
+
+    channel: str  # "axis C", "tool tip"
+    quantity: str  # "velocity", "acceleration", "jerk"
+    value: float
+    limit: float
+    unit: str
+    cycle: int
+
+    def text(self) -> str:
+        return (
+            f"{self.channel} {self.quantity} {self.value:.6g} {self.unit} over its limit "
+            f"{self.limit:.6g} {self.unit}"
+        )
+
+
+_QUANTITIES = (("velocity", 1.0, "/s"), ("acceleration", 2.0, "/s²"), ("jerk", 3.0, "/s³"))
+
+
+def _violations(
+    axes: Array, tip: Array, dt_s: float, lim: ChannelLimits
+) -> tuple[IntArray, Array, _Breach | None]:
+    """Cycles ``(m,)`` near which a limit is exceeded, the factor ``(m,)`` the speed must drop
+    and the worst breach (largest factor), or ``None`` when every limit holds.
 
     Velocity ratios count as they are, acceleration ratios by their square root, jerk ratios by
     their cube root (a local time scaling by λ scales them by λ, λ², λ³). The common case, no
@@ -399,31 +439,77 @@ def _violations(axes: Array, tip: Array, dt_s: float, lim: ChannelLimits) -> tup
     n = axes.shape[0]
     idx: list[IntArray] = []
     fac: list[Array] = []
-    for diffs, limit, power in (
-        (dv, lim.velocity[1:] * dt_s, 1.0),
-        (da, lim.acceleration[1:] * dt_s**2, 2.0),
-        (dj, lim.jerk[1:] * dt_s**3, 3.0),
+    worst: _Breach | None = None
+    worst_factor = 1.0
+    for diffs, limits, (what, power, per) in zip(
+        (dv, da, dj), (lim.velocity, lim.acceleration, lim.jerk), _QUANTITIES, strict=True
     ):
+        limit = limits[1:] * dt_s**power
         peak = np.maximum(diffs.max(axis=1), -diffs.min(axis=1))
         for ax in np.flatnonzero(peak > limit):
             ratio = np.abs(diffs[ax]) / limit[ax]
             bad = np.flatnonzero(ratio > 1.0)
             idx.append(bad)
             fac.append(ratio[bad] ** (1.0 / power))
-    for diffs, limit, power in (
-        (ta, lim.acceleration[0] * dt_s**2, 2.0),
-        (tj, lim.jerk[0] * dt_s**3, 3.0),
+            k = int(np.argmax(ratio))
+            if ratio[k] ** (1.0 / power) > worst_factor:
+                worst_factor = float(ratio[k] ** (1.0 / power))
+                unit = ("m" if ax in LINEAR_AXES else "rad") + per
+                worst = _Breach(
+                    f"axis {AXIS_NAMES[ax]}",
+                    what,
+                    float(peak[ax]) / dt_s**power,
+                    float(limits[1 + ax]),
+                    unit,
+                    max(0, min(n - 1, k - 2)),
+                )
+    for diffs, limit0, (what, power, per) in zip(
+        (ta, tj), (lim.acceleration[0], lim.jerk[0]), _QUANTITIES[1:], strict=True
     ):
+        limit = limit0 * dt_s**power
         norm2 = diffs[0] * diffs[0] + diffs[1] * diffs[1] + diffs[2] * diffs[2]
         if norm2.max() > limit * limit:
             ratio = np.sqrt(norm2) / limit
             bad = np.flatnonzero(ratio > 1.0)
             idx.append(bad)
             fac.append(ratio[bad] ** (1.0 / power))
+            k = int(np.argmax(ratio))
+            if ratio[k] ** (1.0 / power) > worst_factor:
+                worst_factor = float(ratio[k] ** (1.0 / power))
+                worst = _Breach(
+                    "tool tip",
+                    what,
+                    float(ratio[k]) * limit0,
+                    float(limit0),
+                    "m" + per,
+                    max(0, min(n - 1, k - 2)),
+                )
     if not idx:
-        return np.empty(0, dtype=np.int64), np.empty(0)
+        return np.empty(0, dtype=np.int64), np.empty(0), None
     # Row i of a difference of the rest-padded samples involves cycle i - 2 and its neighbours.
-    return np.clip(np.concatenate(idx) - 2, 0, n - 1), np.concatenate(fac)
+    return np.clip(np.concatenate(idx) - 2, 0, n - 1), np.concatenate(fac), worst
+
+
+def _no_schedule(
+    rounds: int,
+    breach: _Breach | None,
+    s_m: float,
+    length_m: float,
+    u: float,
+    binding: str,
+) -> InterpolationError:
+    """The error when repair rounds are exhausted: the axis, the place and the limit that binds."""
+    what = breach.text() if breach is not None else "the planned speed over the limit curve"
+    return InterpolationError(
+        f"no schedule within the limits after {rounds} repair rounds: {what} at "
+        f"s = {s_m * MM_PER_M:.4f} mm of {length_m * MM_PER_M:.4f} mm (path parameter "
+        f"u = {u:.9g}); the planned speed there is set by {binding}. The feed override "
+        "(feed_override) lowers every speed; the machine's limits are in its machine file",
+        s_m=s_m,
+        u=u,
+        axis=breach.channel if breach is not None else None,
+        limit=binding,
+    )
 
 
 def interpolate(
@@ -471,7 +557,15 @@ def interpolate(
     full = _channel_limits(machine, feed, tip_acc, tip_jerk, 0.0)
     table = ArcLengthTable.build(path.tip, opts.table_step_m)
     evaluator = PoseEvaluator.build(path)
-    grid = PathGrid.sample(path, evaluator, table, machine.kinematics, opts.grid_step_m)
+    grid = PathGrid.sample(
+        path,
+        evaluator,
+        table,
+        machine.kinematics,
+        opts.grid_step_m,
+        opts.singularity_cone_rad,
+        opts.orientation_tolerance_rad,
+    )
     planner = _Planner(grid, lim, opts, dt, tip_acc, tip_jerk)
     spread = max(1, math.ceil(float(np.sqrt(planner.x_base.max())) * planner.window_s / grid.h))
     speed_tol = 0.5 * opts.limit_margin + 1e-4
@@ -482,21 +576,32 @@ def interpolate(
         idx, ratio = planner.speed_violations(s_cycles, speed_tol)
         if idx.size:
             planner.lower(idx, ratio, 0, tangential=False)
+            breach = None
+            where_cycle = int(np.clip(idx[np.argmax(ratio)], 0, grid.s.size - 1))
         else:
             u = table.u_of_s(s_cycles)
             tip, ori = evaluator.pose(u)
-            axes = machine.kinematics.inverse_many(tip, ori, grid.c_ref_rad)
-            cyc, r = _violations(axes, tip, dt, full)
+            axes = grid.rotary.axes(s_cycles, tip, ori)
+            cyc, r, breach = _violations(axes, tip, dt, full)
             if cyc.size == 0:
                 break
+            where_cycle = breach.cycle if breach is not None else int(cyc[0])
             # Aim for the middle of the margin: (1 - margin / 2) of each limit.
             cyc_idx = np.rint(s_cycles[cyc] / grid.h).astype(np.int64)
             planner.lower(cyc_idx, r / (1.0 - 0.5 * opts.limit_margin), spread, tangential=True)
         rounds += 1
         if rounds > opts.max_repair_iterations:
-            raise InterpolationError(
-                f"no schedule within the limits after {opts.max_repair_iterations} repair "
-                "rounds; raise max_repair_iterations or limit_margin"
+            # where_cycle is a grid index for a speed breach, a cycle index otherwise.
+            at = grid.s[where_cycle] if breach is None else s_cycles[where_cycle]
+            s_at = float(at)
+            gi = int(np.clip(round(s_at / grid.h), 0, grid.s.size - 1))
+            raise _no_schedule(
+                opts.max_repair_iterations,
+                breach,
+                s_at,
+                table.length_m,
+                float(table.u_of_s(np.array([s_at]))[0]),
+                binding_limit(grid, lim, opts.chord_error_max_m, dt, gi),
             )
 
     feed_real = np.zeros(s_cycles.size)
@@ -504,12 +609,19 @@ def interpolate(
     feed_real[:-1] = np.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2]) / dt
     sched = np.zeros(s_cycles.size)
     sched[:-1] = np.diff(s_cycles) / dt
+    commanded = grid.rotary.commanded_orientation(axes)
+    programmed = np.ascontiguousarray(ori)
+    deviation = (
+        deviation_rad(programmed, commanded) if grid.rotary.regions else np.zeros(s_cycles.size)
+    )
+    if not grid.rotary.regions:
+        commanded = programmed
     return Interpolation(
         dt_s=dt,
         s=s_cycles,
         u=u,
         tip=np.ascontiguousarray(tip),
-        orientation=np.ascontiguousarray(ori),
+        orientation=commanded,
         feed_m_per_s=feed_real,
         scheduled_feed_m_per_s=sched,
         axes=axes,
@@ -520,4 +632,6 @@ def interpolate(
         tip_acceleration_max_m_per_s2=tip_acc,
         tip_jerk_max_m_per_s3=tip_jerk,
         repair_rounds=rounds,
+        programmed_orientation=programmed,
+        orientation_deviation_rad=deviation,
     )

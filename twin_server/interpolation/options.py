@@ -9,7 +9,32 @@ from shared.errors import ContourTwinError
 
 
 class InterpolationError(ContourTwinError, ValueError):
-    """The interpolator cannot plan this path under these settings; the message says why."""
+    """The interpolator cannot plan this path under these settings; the message says why.
+
+    Attributes
+    ----------
+    s_m, u : float or None
+        Where on the path (tool-tip arc length in m, NURBS parameter), when the error is local.
+    axis : str or None
+        The channel whose limit was broken (``"axis C"``, ``"tool tip"``), when known.
+    limit : str or None
+        The limit that binds the feed at that place, in words with its value.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        s_m: float | None = None,
+        u: float | None = None,
+        axis: str | None = None,
+        limit: str | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.s_m = s_m
+        self.u = u
+        self.axis = axis
+        self.limit = limit
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,6 +68,14 @@ class InterpolationOptions:
     max_repair_iterations : int
         How often the planner may lower the limit curve where a planned profile broke a limit
         before it gives up with :class:`InterpolationError`. Default 12.
+    singularity_cone_rad : float
+        Half-angle of the cone around the C axis (tool tilt from A = a0) inside which the
+        commanded orientation may deviate from the programmed one so that C need not spin near
+        the rotary singularity (docs/interpolation.md). 0 < value <= 0.5. Default 0.035 (2.0 deg).
+    orientation_tolerance_rad : float
+        Largest angle between the commanded and the programmed tool orientation inside that cone;
+        outside it the orientation is the programmed one. 0 < value <= 0.05 and below the cone.
+        Default 0.002 (2 mrad, 0.11 deg).
     max_cycles : int
         Refuse paths that would take more cycles than this (a near-zero limit somewhere makes the
         schedule endless). Default 20,000,000 (11 h at 2 ms).
@@ -56,6 +89,8 @@ class InterpolationOptions:
     grid_step_m: float = 2e-4
     table_step_m: float = 2e-3
     max_repair_iterations: int = 12
+    singularity_cone_rad: float = 0.035
+    orientation_tolerance_rad: float = 0.002
     max_cycles: int = 20_000_000
 
     def __post_init__(self) -> None:
@@ -76,6 +111,15 @@ class InterpolationOptions:
             raise InterpolationError(
                 "grid_step_m must be <= 5e-3 m and table_step_m <= 5e-2 m, got "
                 f"{self.grid_step_m!r} and {self.table_step_m!r}"
+            )
+        _check_range("singularity_cone_rad", self.singularity_cone_rad, 0.0, 0.5, low_open=True)
+        _check_range(
+            "orientation_tolerance_rad", self.orientation_tolerance_rad, 0.0, 0.05, low_open=True
+        )
+        if self.orientation_tolerance_rad >= self.singularity_cone_rad:
+            raise InterpolationError(
+                "orientation_tolerance_rad: expected a value below singularity_cone_rad "
+                f"({self.singularity_cone_rad!r}), got {self.orientation_tolerance_rad!r}"
             )
         for name in ("max_repair_iterations", "max_cycles"):
             value = getattr(self, name)

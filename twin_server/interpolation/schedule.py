@@ -9,7 +9,7 @@ X, Y, Z, A, C (see docs/interpolation.md for the derivation of each bound).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,6 +20,7 @@ from shared.axes import N_AXES, Axis
 from shared.kinematics import AcHeadKinematics
 from twin_server.interpolation.arclength import ArcLengthTable
 from twin_server.interpolation.options import InterpolationError
+from twin_server.interpolation.singularity import RotaryCommand
 from twin_server.toolpath.nurbs import DualNurbsPath, OrientationForm
 
 Array = NDArray[np.float64]
@@ -163,8 +164,9 @@ class PathGrid:
         neighbours. Units: 1, 1/m, 1/m² for the tip and linear axes; rad/m, rad/m², rad/m³ for A, C.
     curvature : ndarray, shape (N,)
         Tool-tip curvature, 1/m.
-    c_ref_rad : float or None
-        C reference for inverse kinematics along this path (see :func:`start_c_reference`).
+    rotary : RotaryCommand
+        C along the path, planned near the singularity (module ``singularity``); every axis
+        command of this path comes from its :meth:`~RotaryCommand.axes`.
     """
 
     h: float
@@ -173,7 +175,7 @@ class PathGrid:
     d2: Array
     d3: Array
     curvature: Array
-    c_ref_rad: float | None
+    rotary: RotaryCommand
 
     @classmethod
     def sample(
@@ -183,15 +185,28 @@ class PathGrid:
         table: ArcLengthTable,
         kinematics: AcHeadKinematics,
         step_m: float,
+        cone_rad: float,
+        tolerance_rad: float,
     ) -> PathGrid:
-        """Sample ``path`` every ``step_m`` (or finer: at least 8 intervals) of tip arc length."""
+        """Sample ``path`` every ``step_m`` (or finer: at least 8 intervals) of tip arc length.
+
+        Within ``cone_rad`` of the C axis the commanded orientation may deviate from the
+        programmed one by up to ``tolerance_rad`` (:class:`RotaryCommand`).
+        """
         n = max(8, math.ceil(table.length_m / step_m))
         s = np.linspace(0.0, table.length_m, n + 1)
         h = table.length_m / n
         u = table.u_of_s(s)
         tip, ori = evaluator.pose(u)
-        c_ref = start_c_reference(path, kinematics)
-        q = kinematics.inverse_many(tip, ori, c_ref)
+        rotary = RotaryCommand.plan(
+            s,
+            ori,
+            lambda sq: evaluator.pose(table.u_of_s(sq)),
+            kinematics,
+            cone_rad,
+            tolerance_rad,
+        )
+        q = rotary.axes(s, tip, ori)
         # Channel-major (6, N): differences and reductions run along contiguous rows.
         t1, t2, t3 = _derivatives(np.ascontiguousarray(tip.T), h)
         q1, q2, q3 = _derivatives(np.ascontiguousarray(q.T), h)
@@ -202,10 +217,10 @@ class PathGrid:
             d[0] = np.sqrt(tv[0] * tv[0] + tv[1] * tv[1] + tv[2] * tv[2])
             np.abs(qv, out=d[1:])
         curvature = d2[0].copy()
-        _refine_rotary(s, h, evaluator, table, kinematics, d1, d2, d3)
+        _refine_rotary(s, h, evaluator, table, rotary, d1, d2, d3)
         for d in (d1, d2, d3):
             d[:] = _neighbour_max(d)
-        return cls(h, s, d1, d2, d3, curvature, c_ref)
+        return cls(h, s, d1, d2, d3, curvature, rotary)
 
 
 def _refine_rotary(
@@ -213,7 +228,7 @@ def _refine_rotary(
     h: float,
     evaluator: PoseEvaluator,
     table: ArcLengthTable,
-    kinematics: AcHeadKinematics,
+    rotary: RotaryCommand,
     d1: Array,
     d2: Array,
     d3: Array,
@@ -224,9 +239,8 @@ def _refine_rotary(
     grid's differences miss. Every interval whose A or C step exceeds ``REFINE_ROTARY_STEP_RAD``
     (the largest ones, at most ``max(64, N / 16)``) is resampled ``_REFINE`` times finer over
     three intervals around it, and the axis derivatives found there raise the grid's at both ends
-    of the interval. Only magnitudes are used, so the C branch the resampling takes (C or C + pi
-    with A mirrored) does not matter; its inverse kinematics runs without travel checks
-    (unwrapping across separate pieces may shift C by turns).
+    of the interval. The resampled axes come from the same :class:`RotaryCommand` as the grid's
+    (branch nearest the planned C), without travel checks (the grid and the cycles have one).
     """
     n = s.size - 1
     # Rotary step per interval from the grid's own derivative rows (d1[4], d1[5]: A, C).
@@ -243,15 +257,7 @@ def _refine_rotary(
     hs = h / _REFINE
     s_sub = (s[start][:, None] + hs * np.arange(m)[None, :]).ravel()
     tip, ori = evaluator.pose(table.u_of_s(s_sub))
-    # No travel check here (the main grid and the cycles have one), but the same branch rule:
-    # negative tilt stays allowed exactly when the machine allows it.
-    a_min = -math.inf if kinematics.negative_tilt_allowed else kinematics.a0_rad
-    loose = replace(
-        kinematics,
-        travel_min=(-math.inf,) * 3 + (a_min, -math.inf),
-        travel_max=(math.inf,) * N_AXES,
-    )
-    sub = loose.inverse_many(tip, ori, None).reshape(flagged.size, m, N_AXES)
+    sub = rotary.axes(s_sub, tip, ori, check_travel=False).reshape(flagged.size, m, N_AXES)
     fd1 = np.abs(sub[:, 2:] - sub[:, :-2]).max(axis=1) / (2.0 * hs)
     fd2 = np.abs(sub[:, 2:] - 2.0 * sub[:, 1:-1] + sub[:, :-2]).max(axis=1) / (hs * hs)
     fd3 = np.abs(sub[:, 4:] - 2.0 * sub[:, 3:-1] + 2.0 * sub[:, 1:-3] - sub[:, :-4]).max(axis=1) / (
@@ -260,29 +266,6 @@ def _refine_rotary(
     for d, fd in ((d1, fd1), (d2, fd2), (d3, fd3)):
         for end in (flagged, flagged + 1):
             np.maximum.at(d[1:].T, end, fd)
-
-
-def start_c_reference(path: DualNurbsPath, kinematics: AcHeadKinematics) -> float | None:
-    """C reference for a path that starts with the tool along the C axis, rad, else None.
-
-    There C is undefined and inverse kinematics would hold it at c0, then jump to the C of the
-    first tilted pose. The reference is instead the azimuth of the departure: the C of the pose a
-    tiny step into the path whose tilt is ten times the singularity tolerance, so the held C and
-    the C of the first tilted cycle agree to within a fraction of a microradian.
-    """
-    u0, u1 = path.u_range
-    tol = math.sin(kinematics.singular_tol_rad)
-    first = path.orientation(np.array([u0]))[0]
-    if math.hypot(first[0], first[1]) >= tol:
-        return None
-    probe = u0 + (u1 - u0) * np.logspace(-13, 0, 131)
-    ori = path.orientation(probe)
-    tilt = np.hypot(ori[:, 0], ori[:, 1])
-    off = np.flatnonzero(tilt >= 10.0 * tol)
-    if off.size == 0:
-        return None
-    o = ori[off[0]]
-    return float(math.atan2(-o[0], o[1]) + kinematics.c0_rad)
 
 
 @dataclass(frozen=True, slots=True)
@@ -428,3 +411,32 @@ def jerk_filter(s_k: Array, m: int) -> Array:
     np.cumsum((hi - lo) / m, out=out[1:])
     out[-1] = s_k[-1]
     return np.minimum(out, s_k[-1])
+
+
+def binding_limit(
+    grid: PathGrid, limits: ChannelLimits, chord_error_m: float, dt_s: float, i: int
+) -> str:
+    """The term of :func:`limit_curve` that sets the speed at grid point ``i``, in words."""
+    names = ("tool tip", "axis X", "axis Y", "axis Z", "axis A", "axis C")
+    units = ("m", "m", "m", "m", "rad", "rad")
+    feed = float(limits.velocity[0])
+    cands: list[tuple[float, str]] = [(feed, f"the programmed feed {feed * 1e3:.6g} mm/s")]
+    for ch in range(N_CHANNELS):
+        d1, d2, d3 = grid.d1[ch, i], grid.d2[ch, i], grid.d3[ch, i]
+        u = units[ch]
+        if ch > 0 and d1 > 0.0:
+            v = float(limits.velocity[ch])
+            cands.append((v / d1, f"{names[ch]} velocity {v:.6g} {u}/s"))
+        if d2 > 0.0:
+            a = float(limits.acceleration[ch])
+            cands.append((math.sqrt(ETA_ACC * a / d2), f"{names[ch]} acceleration {a:.6g} {u}/s²"))
+        if d3 > 0.0:
+            j = float(limits.jerk[ch])
+            cands.append((float(np.cbrt(ETA_JERK * j / d3)), f"{names[ch]} jerk {j:.6g} {u}/s³"))
+    kappa = float(grid.curvature[i])
+    if kappa > 0.0 and 1.0 / kappa > chord_error_m:
+        rho = 1.0 / kappa
+        v_chord = 2.0 / dt_s * math.sqrt(2.0 * rho * chord_error_m - chord_error_m**2)
+        cands.append((v_chord, f"the chord error {chord_error_m * 1e6:.6g} µm"))
+    v, text = min(cands)
+    return f"{text} (speed there {v * 1e3:.6g} mm/s)"
