@@ -1,7 +1,8 @@
 """The dashboard in real headless Chromium (Debian's, driven by Playwright) against a real
 rt-controller and twin-server: live status rate and charts while a job runs, a malformed G-code
 upload, a job started from the page and its comparison view, requests only to the twin server,
-and the link turning stale when the controller stops. Screenshots go to tests/artifacts/.
+tick labels and axis ranges of the job page, feeds in mm/min, the CSV and PNG exports, and the
+link turning stale when the controller stops. Screenshots go to tests/artifacts/.
 
 Skipped when /usr/bin/chromium or playwright is missing, except with CI=true (then a failure):
 ``./scripts/install-browser`` and ``./scripts/bootstrap dev`` install them.
@@ -9,8 +10,11 @@ Skipped when /usr/bin/chromium or playwright is missing, except with CI=true (th
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
+import struct
 import sys
 import time
 from collections.abc import Iterator
@@ -46,6 +50,25 @@ HIGH_K_CE = 3.0
 JOB_TIMEOUT_S = 60.0
 MIN_STATUS_PER_S = 9.0
 RATE_WINDOW_S = 2.0
+
+# A straight line in X with the tool tilted to A = 15 deg: Y, Z, A and C stand still, the case
+# whose position plots showed "-72.444, -72.445, -72.445" and "15, 15", and whose side view is flat.
+FLAT_GCODE = "G90 G21\nG01 X0 Y0 Z0 A15 C0 F3000\nG01 X10\nG01 X20\nG01 X30\nG01 X40\nM30\n"
+S_CURVE_FEED_MM_PER_MIN = "3000"  # 50 mm/s in the JSON file
+MIN_SPAN_MM = 2.0  # charts.js MIN_SPAN.mm: the side view of a flat path shows at least ±1 mm
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+POSITION_CHARTS = tuple(f"job-axis-{a}" for a in "XYZAC")
+
+# Per position chart: the tick labels uPlot painted (mirrored into the DOM per axis, charts.js
+# tickMirror), the y axis' name, and the finite y values of its series.
+AXIS_TICKS_JS = """names => names.map(name => {
+    const box = document.getElementById('chart-axis-' + name.slice('job-axis-'.length));
+    const axes = [...box.querySelectorAll('.axis-ticks p')].map(p => ({
+        name: p.dataset.name, ticks: JSON.parse(p.dataset.ticks || '[]')}));
+    const u = window.contourTwin.charts.get(name);
+    const ys = u.data.slice(1).flat().filter(Number.isFinite);
+    return {name, axes, lo: Math.min(...ys), hi: Math.max(...ys)};
+})"""
 
 CHARTS_JS = """() => Object.fromEntries([...window.contourTwin.charts.entries()].map(([k, u]) =>
     [k, {points: u.data[0].length,
@@ -200,8 +223,19 @@ class Page:
         result: dict[str, dict[str, int]] = self.page.evaluate(CHARTS_JS)
         return result
 
+    def download(self, selector: str) -> bytes:
+        """Click the export control `selector` and return the bytes of the download it starts."""
+        with self.page.expect_download(timeout=30_000) as info:
+            self.page.locator(selector).click()
+        download = info.value
+        assert download.failure() is None, (selector, download.failure())
+        data: bytes = Path(download.path()).read_bytes()
+        return data
+
     def assert_clean(self) -> None:
-        foreign = [u for u in self.urls if not u.startswith(self.origin + "/")]
+        # blob: URLs of this origin are the page's own exports (object URLs it created)
+        same = (self.origin + "/", f"blob:{self.origin}/")
+        foreign = [u for u in self.urls if not u.startswith(same)]
         assert not foreign, f"requests beyond the twin server: {foreign}"
         assert self.urls, "no request recorded"
         assert not self.errors, f"page errors: {self.errors}"
@@ -215,6 +249,7 @@ def page(browser: Any, stack: Stack) -> Iterator[Page]:
     context.close()
 
 
+@pytest.mark.e2e
 def test_machine_view_gets_10_hz_status_and_draws_live_charts(stack: Stack, page: Page) -> None:
     page.open("#/machine/m1")
     r = stack.api.post(
@@ -250,6 +285,7 @@ def test_machine_view_gets_10_hz_status_and_draws_live_charts(stack: Stack, page
     page.assert_clean()
 
 
+@pytest.mark.e2e
 def test_malformed_gcode_upload_shows_the_line(stack: Stack, page: Page, tmp_path: Path) -> None:
     bad = tmp_path / "bad.nc"
     bad.write_text(MALFORMED_GCODE, encoding="utf-8")
@@ -267,6 +303,7 @@ def test_malformed_gcode_upload_shows_the_line(stack: Stack, page: Page, tmp_pat
     page.assert_clean()
 
 
+@pytest.mark.e2e
 def test_job_started_from_the_page_completes_and_compares(stack: Stack, page: Page) -> None:
     page.open("#/toolpaths")
     p = page.page
@@ -348,6 +385,7 @@ def _done_job(stack: Stack) -> dict[str, Any]:
     return stack.wait_job(r.json()["id"], ("done",), JOB_TIMEOUT_S)
 
 
+@pytest.mark.e2e
 def test_trace_and_plan_commands_agree_with_the_report(stack: Stack) -> None:
     job = _done_job(stack)
     full = stack.api.get(f"/jobs/{job['id']}/trace", params={"max_points": 50_000}).json()
@@ -380,6 +418,7 @@ def test_trace_and_plan_commands_agree_with_the_report(stack: Stack) -> None:
     assert stack.api.get("/plans/nope/commands").status_code == 404
 
 
+@pytest.mark.e2e
 def test_every_view_requests_only_the_twin_server(stack: Stack, page: Page) -> None:
     jobs = stack.api.get("/jobs").json()
     page.open("#/machine")
@@ -418,6 +457,7 @@ SOAK_JS = """async () => {
 }"""
 
 
+@pytest.mark.e2e
 def test_strip_chart_memory_stays_bounded_over_an_hour_of_updates(stack: Stack, page: Page) -> None:
     page.open("#/jobs")
     result = page.page.evaluate(SOAK_JS)
@@ -427,6 +467,7 @@ def test_strip_chart_memory_stays_bounded_over_an_hour_of_updates(stack: Stack, 
     page.assert_clean()
 
 
+@pytest.mark.e2e
 def test_without_the_charting_libraries_the_page_says_how_to_install(
     stack: Stack, page: Page
 ) -> None:
@@ -444,6 +485,251 @@ def test_without_the_charting_libraries_the_page_says_how_to_install(
     page.assert_clean()
 
 
+# ---------------------------------------------------------------------------- ticks, units, exports
+def _csv_rows(data: bytes) -> list[list[str]]:
+    return list(csv.reader(io.StringIO(data.decode("utf-8-sig"))))
+
+
+def _png_size(data: bytes) -> tuple[int, int]:
+    assert data[:8] == PNG_SIGNATURE, data[:16]
+    assert data[12:16] == b"IHDR"
+    width, height = struct.unpack(">II", data[16:24])
+    return int(width), int(height)
+
+
+def _number(label: str) -> float:
+    return float(label.replace("\u2212", "-"))
+
+
+TICK_PROPERTY_JS = """async () => {
+    const { niceRange, tickValues, tickLabels, MIN_SPAN } = await import('/static/charts.js');
+    let seed = 12345;
+    const rnd = () => (seed = (seed * 16807) % 2147483647) / 2147483647;
+    const bad = [];
+    const check = (lo, hi, minSpan) => {
+        const r = niceRange(lo, hi, { minSpan });
+        const t = tickValues(r.min, r.max, r.step);
+        const l = tickLabels(t);
+        const ok = new Set(l).size === l.length && t.length >= 3 && t.length <= 7
+            && r.min <= lo && r.max >= hi && r.max - r.min >= minSpan * (1 - 1e-9)
+            && l.every((s, i) => Math.abs(Number(s) - t[i]) <= 1e-9 * Math.max(1, Math.abs(t[i])));
+        if (!ok && bad.length < 5) bad.push({ lo, hi, minSpan, r, l });
+        return l;
+    };
+    for (let i = 0; i < 20000; i++) {     // spans from 1 nm to 100 m, centres up to 1e6
+        const span = 10 ** (rnd() * 14 - 9);
+        const lo = (rnd() - 0.5) * 10 ** (rnd() * 6) - span * rnd();
+        check(lo, lo + span, rnd() < 0.5 ? 0 : 10 ** (rnd() * 4 - 3));
+    }
+    return { bad, z: check(-72.4446, -72.4444, MIN_SPAN.mm),
+             a: check(14.99999, 15.00001, MIN_SPAN.deg), x: check(-300, 280, MIN_SPAN['µm']) };
+}"""
+
+
+@pytest.mark.e2e
+def test_tick_labels_never_repeat_and_span_the_data(stack: Stack, page: Page) -> None:
+    """The page's own tick functions over 20 000 seeded ranges: distinct labels that read the
+    tick values, 3 to 7 ticks, the whole data range and at least the minimum span shown."""
+    page.open("#/jobs")
+    result = page.page.evaluate(TICK_PROPERTY_JS)
+    assert result["bad"] == [], result["bad"]
+    print(f"\nZ {result['z']}; A {result['a']}; X diff {result['x']}")
+    assert result["z"] == ["-73.5", "-73.0", "-72.5", "-72.0", "-71.5", "-71.0"]
+    assert len(set(result["a"])) == len(result["a"]) >= 3
+    assert result["x"] == ["-400", "-200", "0", "200", "400"]
+    page.assert_clean()
+
+
+def _run_flat_job(stack: Stack) -> dict[str, Any]:
+    r = stack.api.post(
+        "/toolpaths", params={"name": "flat-line"}, files={"file": ("flat.nc", FLAT_GCODE)}
+    )
+    assert r.status_code == 201, r.text
+    r = stack.api.post(
+        "/jobs", json={"machine_id": "m1", "toolpath_id": r.json()["id"], "mode": "none"}
+    )
+    assert r.status_code == 201, r.text
+    return stack.wait_job(r.json()["id"], ("done",), JOB_TIMEOUT_S)
+
+
+def _open_done_job(page: Page, job_id: str) -> None:
+    page.open(f"#/jobs/{job_id}")
+    page.page.locator("section.job[data-trace-state=done]").wait_for(timeout=15_000)
+    # attached, not visible: the planned line of a flat path has no height
+    page.page.locator("#plot-side .scatterlayer .trace").first.wait_for(
+        state="attached", timeout=15_000
+    )
+
+
+def _axis_ticks(page: Page, unit_of: dict[str, str]) -> list[dict[str, Any]]:
+    """The position charts' ticks once every chart shows the y unit `unit_of[axis]`."""
+    want = {f"job-axis-{a}": f"{a} ({u})" for a, u in unit_of.items()}
+    page.page.wait_for_function(
+        """want => Object.entries(want).every(([name, label]) => {
+            const box = document.getElementById('chart-axis-' + name.slice(9));
+            const p = box && box.querySelector('.axis-ticks p[data-axis="1"]');
+            return p && p.dataset.name === label && JSON.parse(p.dataset.ticks || '[]').length > 0;
+        })""",
+        arg=want,
+        timeout=10_000,
+    )
+    charts: list[dict[str, Any]] = page.page.evaluate(AXIS_TICKS_JS, list(want))
+    return charts
+
+
+def _assert_readable(charts: list[dict[str, Any]]) -> None:
+    for c in charts:
+        for axis in c["axes"]:
+            ticks = axis["ticks"]
+            assert len(ticks) >= 3, (c["name"], axis)
+            assert len(set(ticks)) == len(ticks), f"{c['name']} {axis['name']}: repeated {ticks}"
+        y = [_number(t) for t in c["axes"][1]["ticks"]]
+        scale = max(abs(c["lo"]), abs(c["hi"]), 1.0)
+        # the ticks span the data: the axis ends are labelled ticks
+        assert y[0] <= c["lo"] + 1e-9 * scale and y[-1] >= c["hi"] - 1e-9 * scale, (c, y)
+
+
+@pytest.mark.e2e
+def test_position_plots_have_distinct_ticks_over_the_real_range(stack: Stack, page: Page) -> None:
+    flat = _run_flat_job(stack)
+    _open_done_job(page, flat["id"])
+    p = page.page
+    linear = {"X": "mm", "Y": "mm", "Z": "mm", "A": "deg", "C": "deg"}
+    absolute = _axis_ticks(page, linear)
+    _assert_readable(absolute)
+    by_axis = {c["name"]: c["axes"][1]["ticks"] for c in absolute}
+    print(f"\nflat path, positions: {by_axis}")
+    # Y, Z, A stand still: at least the minimum span (2 mm, 2 deg), not µm noise filling it
+    for name in ("job-axis-Y", "job-axis-Z", "job-axis-A"):
+        ticks = [_number(t) for t in by_axis[name]]
+        assert ticks[-1] - ticks[0] >= MIN_SPAN_MM, (name, ticks)
+    # the side view of the flat path: at least ±1 mm of Z, in plain mm (no "40µ")
+    side = p.evaluate(
+        "() => ({range: document.getElementById('plot-side')._fullLayout.yaxis.range, "
+        "ticks: [...document.querySelectorAll('#plot-side .ytick text')].map(t => t.textContent)})"
+    )
+    print(f"side view Z: range {side['range']}, ticks {side['ticks']}")
+    assert side["range"][1] - side["range"][0] >= MIN_SPAN_MM - 1e-9, side
+    assert side["ticks"] and not any("µ" in t or "e" in t for t in side["ticks"]), side
+    page.shot("job-flat")
+
+    p.select_option("#axis-mode", "diff")
+    diff = _axis_ticks(page, {"X": "µm", "Y": "µm", "Z": "µm", "A": "mdeg", "C": "mdeg"})
+    _assert_readable(diff)
+    print(f"flat path, differences: { {c['name']: c['axes'][1]['ticks'] for c in diff} }")
+
+    # a pre-compensated job: several hundred µm of pre-compensation, read off several ticks
+    job = _done_job(stack)
+    _open_done_job(page, job["id"])
+    p.select_option("#axis-mode", "diff")
+    diff = _axis_ticks(page, {"X": "µm", "Y": "µm", "Z": "µm", "A": "mdeg", "C": "mdeg"})
+    _assert_readable(diff)
+    x = next(c for c in diff if c["name"] == "job-axis-X")
+    print(
+        f"s-curve {job['mode']}, X minus command: data {x['lo']:.1f} to {x['hi']:.1f} µm, "
+        f"ticks {x['axes'][1]['ticks']}"
+    )
+    assert x["hi"] - x["lo"] > 100  # the pre-compensation is there to be read
+    page.assert_clean()
+
+
+@pytest.mark.e2e
+def test_feeds_are_shown_in_mm_per_min(stack: Stack, page: Page) -> None:
+    job = _done_job(stack)
+    page.open("#/toolpaths")
+    p = page.page
+    row = p.locator("#toolpaths-table tbody tr", has_text="s-curve").first
+    row.wait_for()
+    headers = p.locator("#toolpaths-table thead th").all_inner_texts()
+    feed_col = headers.index("feed (mm/min)")
+    assert row.locator("td").nth(feed_col).inner_text() == S_CURVE_FEED_MM_PER_MIN
+    assert "mm/s" not in p.locator("main").inner_text()
+    _open_done_job(page, job["id"])
+    feed = p.locator("#job-feed").inner_text()
+    print(f"\njob page feed: {feed}")
+    assert f"{S_CURVE_FEED_MM_PER_MIN} mm/min programmed" in feed
+    assert "mm/min in the plan" in feed
+    assert "mm/s" not in p.locator("main").inner_text()
+    page.assert_clean()
+
+
+@pytest.mark.e2e
+def test_job_page_exports_csv_and_png(stack: Stack, page: Page) -> None:
+    job = _done_job(stack)
+    _open_done_job(page, job["id"])
+    p = page.page
+    samples = _csv_rows(page.download("[data-export=samples-csv]"))
+    assert samples[0][:2] == ["nCycle", "fAxisAct_X"], samples[0]
+    assert len(samples) - 1 == job["cycles_received"]
+    assert all(len(r) == len(samples[0]) for r in samples)
+
+    figures = _csv_rows(page.download("[data-file$='-figures.csv']"))
+    assert figures[0][:2] == ["source", "TTP contour max (µm)"], figures[0]
+    assert [r[0].split(" ")[0] for r in figures[1:]] == ["measured", "predicted", "controller"]
+    measured = job["report"]["measured"]
+    assert float(figures[1][1]) == measured["ttp_contour_max_um"]  # unrounded, not "28.73"
+    limits = _csv_rows(page.download("[data-file$='-command-limits.csv']"))
+    assert limits[0] == ["limit used (ratio)", "X", "Y", "Z", "A", "C"]
+    assert len(limits) == 1 + 6 and limits[6][0] == "applied jerk"
+    assert float(limits[6][5]) == job["report"]["command_limits"]["applied"]["jerk"]["C"]
+    plotted = _csv_rows(page.download("[data-file$='-plotted.csv']"))
+    count = int(p.locator("section.job").get_attribute("data-trace-samples") or 0)
+    assert "ttp_contour_um" in plotted[0] and "C_measured_deg" in plotted[0]
+    assert len(plotted) - 1 == min(count, 2000) and len(plotted[1]) == len(plotted[0])
+
+    buttons = p.locator("[data-export=png]:visible")
+    charts = [buttons.nth(i).get_attribute("data-chart") for i in range(buttons.count())]
+    assert set(charts) >= {"plot-top", "plot-side", "job-contour", *POSITION_CHARTS}, charts
+    sizes = {}
+    for chart in charts:
+        png = page.download(f"[data-export=png][data-chart='{chart}']")
+        sizes[chart] = _png_size(png)
+        assert min(sizes[chart]) > 100, (chart, sizes[chart])
+        if chart in ("plot-side", "job-axis-X"):  # one of each library, to look at
+            (ARTIFACTS / f"dashboard-export-{chart}.png").write_bytes(png)
+    print(f"\nPNG sizes {sizes}; samples CSV {len(samples) - 1} rows x {len(samples[0])} columns")
+
+    page.open("#/toolpaths")
+    p.wait_for_function(
+        f"() => [...document.querySelectorAll('#start-toolpath option')]"
+        f".some(o => o.value === '{stack.toolpath_id}')"
+    )
+    p.select_option("#start-toolpath", stack.toolpath_id)
+    p.select_option("#start-mode", "mpcc")
+    p.locator("#plan-check").click()
+    p.locator("#plan-predicted").wait_for(timeout=JOB_TIMEOUT_S * 1000)
+    assert f"{S_CURVE_FEED_MM_PER_MIN} mm/min programmed" in p.locator("#plan-feed").inner_text()
+    predicted = _csv_rows(page.download("[data-file$='-predicted.csv']"))
+    assert predicted[0] == ["predicted", "none (interpolated commands)", "mpcc"], predicted[0]
+    assert predicted[1][0] == "TTP contour max (µm)" and len(predicted) == 1 + 7
+    # the same plan recipe as the finished job's: the same prediction, unrounded
+    assert float(predicted[1][2]) == job["report"]["predicted"]["ttp_contour_max_um"]
+    plan_limits = _csv_rows(page.download("#plan-summary [data-file$='-command-limits.csv']"))
+    assert len(plan_limits) == 1 + 3 and plan_limits[1][0] == "planned velocity"
+    page.assert_clean()
+
+
+@pytest.mark.e2e
+def test_machine_and_compare_charts_export_png(stack: Stack, page: Page) -> None:
+    job = _done_job(stack)
+    page.open("#/machine/m1")
+    p = page.page
+    p.wait_for_function("() => window.contourTwin.charts.has('live-contour')")
+    for chart in ("live-contour", "live-fe-linear", "live-fe-rotary"):
+        assert min(_png_size(page.download(f"[data-chart='{chart}']"))) > 100
+    page.open(f"#/compare/{job['toolpath_id']}")
+    p.wait_for_function(
+        "() => window.contourTwin.charts.get('compare-ttp')?.data[0].length > 0", timeout=15_000
+    )
+    p.locator("#plot-compare-top .scatterlayer .trace").first.wait_for(timeout=15_000)
+    for chart in ("compare-ttp", "compare-tori", "plot-compare-top"):
+        assert min(_png_size(page.download(f"[data-chart='{chart}']"))) > 100
+    figures = _csv_rows(page.download("[data-file$='-figures.csv']"))
+    assert figures[0][:3] == ["job", "mode", "TTP max (µm)"] and len(figures) >= 2
+    page.assert_clean()
+
+
+@pytest.mark.e2e
 def test_link_turns_stale_when_the_controller_stops(stack: Stack, page: Page) -> None:
     """Last: it stops the module's rt-controller."""
     page.open("#/machine/m1")

@@ -2,7 +2,8 @@
 // the offending lines of the file), check a plan (predicted figures, the critical-gain warning
 // for K_ce), start a job with a compensation mode and K_ce.
 
-import { get, post, errorText, ApiError, el, fmt, shortId, localTime, limitTable, ViewLife } from "./api.js";
+import { get, post, errorText, ApiError, el, fmt, fmtFeed, numCell, feedMmPerMin, shortId, localTime, limitTable, ViewLife } from "./api.js";
+import { exportBar, tableCsvButton } from "./exports.js";
 
 const PLAN_POLL_MS = 400;
 const EXCERPT_LINES = 3; // lines shown around an offending G-code line
@@ -51,7 +52,7 @@ export function mountToolpaths(main, ctx) {
     "table",
     { class: "list", id: "toolpaths-table" },
     el("caption", {}, "Stored toolpaths"),
-    el("thead", {}, el("tr", {}, ...["name", "id", "format", "length (mm)", "machining time (s)", "feed (mm/s)", "uploaded", ""].map((h) => el("th", { scope: "col" }, h)))),
+    el("thead", {}, el("tr", {}, ...["name", "id", "format", "length (mm)", "machining time (s)", "feed (mm/min)", "uploaded", ""].map((h) => el("th", { scope: "col" }, h)))),
     tpBody,
   );
 
@@ -116,7 +117,7 @@ export function mountToolpaths(main, ctx) {
             el("td", {}, t.source_format),
             el("td", { class: "num" }, fmt(t.summary.length_mm, 1)),
             el("td", { class: "num" }, fmt(t.summary.machining_time_s, 2)),
-            el("td", { class: "num" }, fmt(t.summary.feed_mm_per_s, 1)),
+            el("td", { class: "num", "data-value": feedMmPerMin(t.summary.feed_mm_per_s) }, fmtFeed(t.summary.feed_mm_per_s, false)),
             el("td", {}, localTime(t.created_at)),
             el(
               "td",
@@ -169,7 +170,7 @@ export function mountToolpaths(main, ctx) {
     try {
       const t = await post(`/toolpaths${q}`, body, { timeoutMs: 60000 });
       uploadResult.replaceChildren(
-        el("p", { class: "ok", id: "upload-ok" }, `Stored “${t.name}” (${shortId(t.id)}): ${fmt(t.summary.length_mm, 1, "mm")}, ${fmt(t.summary.machining_time_s, 2, "s")} at ${fmt(t.summary.feed_mm_per_s, 1, "mm/s")}.`),
+        el("p", { class: "ok", id: "upload-ok" }, `Stored “${t.name}” (${shortId(t.id)}): ${fmt(t.summary.length_mm, 1, "mm")}, ${fmt(t.summary.machining_time_s, 2, "s")} at ${fmtFeed(t.summary.feed_mm_per_s)}.`),
       );
       await loadToolpaths(t.id);
     } catch (err) {
@@ -201,15 +202,46 @@ export function mountToolpaths(main, ctx) {
     const gains = Object.entries(r.critical_k_ce);
     const [axis, kmin] = gains.reduce((a, b) => (b[1] < a[1] ? b : a));
     const pred = r.predicted.mpcc ?? r.predicted.none;
+    const tp = toolpaths.find((t) => t.id === p.toolpath_id);
+    const feed = r.interpolation?.tip_feed_max_mm_per_s;
+    const predicted = predictedTable(r);
+    const limits = r.command_limits ? limitTable("plan-limits", `Command limits (${r.recipe?.compensation ?? "plan"}): peak use per axis`, [["planned", r.command_limits]]) : null;
+    const short = shortId(p.id);
     planResult.replaceChildren(
       el(
         "div",
         { class: "plan", id: "plan-summary" },
-        el("p", {}, `Plan ${shortId(p.id)}: ${r.cycles} cycles, ${fmt(r.duration_s, 2, "s")}. Predicted TTP contour max ${fmt(pred.ttp_contour_max_um, 2, "µm")} (${r.mpcc ? "with MPCC" : "without MPCC"}; without: ${fmt(r.predicted.none.ttp_contour_max_um, 2, "µm")}).`),
+        el("p", {}, `Plan ${short}: ${r.cycles} cycles, ${fmt(r.duration_s, 2, "s")}. Predicted TTP contour max ${fmt(pred.ttp_contour_max_um, 2, "µm")} (${r.mpcc ? "with MPCC" : "without MPCC"}; without: ${fmt(r.predicted.none.ttp_contour_max_um, 2, "µm")}).`),
+        el("p", { id: "plan-feed" }, `Feed: ${tp ? `${fmtFeed(tp.summary.feed_mm_per_s)} programmed; ` : ""}tool-tip feed up to ${fmtFeed(feed)} in the plan.`),
         el("p", {}, `Critical K_ce: ${kmin.toFixed(4)} (axis ${axis}).`),
         ...r.warnings.map((w) => el("p", { class: "warn", role: "alert" }, `Warning: ${w}`)),
-        ...(r.command_limits ? [limitTable("plan-limits", `Command limits (${r.recipe?.compensation ?? "plan"}): peak use per axis`, [["planned", r.command_limits]])] : []),
+        predicted,
+        exportBar(tableCsvButton(predicted, `plan-${short}-predicted.csv`, "the predicted figures")),
+        ...(limits ? [limits, exportBar(tableCsvButton(limits, `plan-${short}-command-limits.csv`, "the plan's command-limit use"))] : []),
       ),
+    );
+  }
+
+  /** The plan's predicted figures, one row per figure, one column per command stream (without
+   *  and, when planned, with MPCC): narrow enough for the form's column. */
+  function predictedTable(r) {
+    const figures = [
+      ["ttp_contour_max_um", "TTP contour max (µm)", 2],
+      ["ttp_contour_mean_um", "TTP contour mean (µm)", 2],
+      ["tori_contour_max_mrad", "TORI contour max (mrad)", 4],
+      ["tori_contour_mean_mrad", "TORI contour mean (mrad)", 4],
+      ["ttp_tracking_max_mm", "TTP tracking max (mm)", 4],
+      ["mean_iterations", "foot-point iterations (mean)", 2],
+    ];
+    const streams = Object.entries(r.predicted);
+    const rows = figures.map(([k, label, d]) => el("tr", {}, el("th", { scope: "row" }, label), ...streams.map(([, f]) => numCell(f?.[k], d))));
+    rows.push(el("tr", {}, el("th", { scope: "row" }, "oscillating"), ...streams.map(([, f]) => el("td", { class: "num" }, f && "oscillating" in f ? (f.oscillating ? "yes" : "no") : "–"))));
+    return el(
+      "table",
+      { class: "list figures", id: "plan-predicted" },
+      el("caption", {}, "Predicted by the twin (plan check)"),
+      el("thead", {}, el("tr", {}, el("th", { scope: "col" }, "predicted"), ...streams.map(([mode]) => el("th", { scope: "col", class: "num" }, mode === "none" ? "none (interpolated commands)" : mode)))),
+      el("tbody", {}, ...rows),
     );
   }
 

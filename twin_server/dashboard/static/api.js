@@ -82,6 +82,28 @@ export function fmt(value, digits, unit = "") {
   return unit ? `${text} ${unit}` : text;
 }
 
+/** A table cell of a number shown with `digits` decimals; `data-value` keeps the unrounded number
+ *  for the CSV export. */
+export function numCell(value, digits, cls = "num") {
+  const raw = typeof value === "number" && Number.isFinite(value) ? String(value) : null;
+  return el("td", { class: cls, "data-value": raw }, fmt(value, digits));
+}
+
+/** mm/min per mm/s: the API and the twin keep feeds in mm/s (SI at the edge: mm); CNC users and
+ *  the G-code F word read mm/min, so every feed is shown in it. */
+export const MM_PER_MIN_PER_MM_PER_S = 60;
+
+/** A feed given in mm/s, in mm/min (no decimals from 100 mm/min up, as an F word). */
+export function feedMmPerMin(mmPerS) {
+  if (typeof mmPerS !== "number" || !Number.isFinite(mmPerS)) return null;
+  return mmPerS * MM_PER_MIN_PER_MM_PER_S;
+}
+
+export function fmtFeed(mmPerS, withUnit = true) {
+  const v = feedMmPerMin(mmPerS);
+  return fmt(v, v !== null && Math.abs(v) < 100 ? 1 : 0, withUnit ? "mm/min" : "");
+}
+
 export function shortId(id) {
   return id ? id.slice(0, 8) : "–";
 }
@@ -114,15 +136,21 @@ export function el(tag, attrs = {}, ...children) {
 
 export const TERMINAL = new Set(["done", "failed", "cancelled"]);
 
-/** Toolpath names by id, for labels; a failed request leaves the map empty (names are cosmetic). */
-export async function toolpathNames(signal) {
-  const names = new Map();
+/** Stored toolpaths by id ({name, summary, ...}); a failed request leaves the map empty (they
+ *  label and annotate, nothing depends on them). */
+export async function toolpathsById(signal) {
+  const byId = new Map();
   try {
-    for (const t of await get("/toolpaths", { signal })) names.set(t.id, t.name);
+    for (const t of await get("/toolpaths", { signal })) byId.set(t.id, t);
   } catch {
-    /* names are cosmetic */
+    /* labels are cosmetic */
   }
-  return names;
+  return byId;
+}
+
+/** Toolpath names by id, for labels. */
+export async function toolpathNames(signal) {
+  return new Map([...(await toolpathsById(signal))].map(([id, t]) => [id, t.name]));
 }
 
 // ---------------------------------------------------------------------------- view lifetime
@@ -189,7 +217,7 @@ export function limitTable(id, caption, rows) {
           el("th", { scope: "row" }, `${label} ${kind}`),
           ...axes.map((a) => {
             const r = usage[kind]?.[a];
-            return el("td", { class: r > 1 + LIMIT_SLACK ? "num over" : "num" }, fmt(r, 3));
+            return numCell(r, 3, r > 1 + LIMIT_SLACK ? "num over" : "num");
           }),
         ),
       );

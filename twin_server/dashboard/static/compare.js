@@ -2,8 +2,9 @@
 // over time of each job on shared axes, the actual paths overlaid, and the headline figures with
 // the reduction against the uncompensated run. New finished jobs appear as they complete.
 
-import { get, errorText, el, fmt, shortId, modeLabel, localTime, toolpathNames, ViewLife } from "./api.js";
-import { lineChart, joinTables, plot, exaggerated, gainSelect, gainOf, COLORS } from "./charts.js";
+import { get, errorText, el, numCell, shortId, modeLabel, localTime, toolpathNames, ViewLife } from "./api.js";
+import { lineChart, joinTables, plot, plotlyPng, mmAxis, exaggerated, gainSelect, gainOf, COLORS } from "./charts.js";
+import { exportBar, pngButton, tableCsvButton } from "./exports.js";
 
 const REFRESH_MS = 3000;
 const MAX_SHOWN = 6;
@@ -29,6 +30,18 @@ export function mountCompare(main, ctx, toolpathId) {
   const toriBox = el("div", { class: "chart", id: "chart-compare-tori" });
   const overlay = el("div", { class: "plotly", id: "plot-compare-top", role: "img", "aria-label": "top view of the actual paths of the compared jobs" });
   const gain = gainSelect("compare-gain", el);
+  const file = (what, ext) => `compare-${shortId(tp)}-${what}.${ext}`;
+  const chartPng = (name, what) =>
+    pngButton(
+      () => {
+        const c = charts.find((x) => x.name === name);
+        if (!c) throw new Error("the chart is not drawn yet");
+        return c.png();
+      },
+      file(name.replace("compare-", ""), "png"),
+      what,
+      name,
+    );
   main.append(
     el(
       "section",
@@ -38,11 +51,15 @@ export function mountCompare(main, ctx, toolpathId) {
       msg,
       picks,
       table,
+      exportBar(tableCsvButton(() => table.querySelector("table"), file("figures", "csv"), "the compared figures")),
       ttpBox,
+      exportBar(chartPng("compare-ttp", "the TTP contour error chart")),
       toriBox,
+      exportBar(chartPng("compare-tori", "the TORI contour error chart")),
       el("h3", {}, "Actual tool-tip paths, top view"),
       el("p", { class: "controls" }, el("label", { for: "compare-gain" }, "Contour deviation drawn "), gain),
       overlay,
+      exportBar(pngButton(() => plotlyPng(overlay), file("top-view", "png"), "the top view", "plot-compare-top")),
     ),
   );
 
@@ -78,7 +95,10 @@ export function mountCompare(main, ctx, toolpathId) {
 
   function renderTable(shown) {
     const base = shown.find((j) => j.mode === "none")?.report?.measured;
-    const red = (v, b) => (b && v !== undefined ? `${(100 * (1 - v / b)).toFixed(1)} %` : "–");
+    const red = (v, b) => {
+      const pct = b && v !== undefined ? 100 * (1 - v / b) : null;
+      return el("td", { class: "num", "data-value": pct }, pct === null ? "–" : `${pct.toFixed(1)} %`);
+    };
     table.replaceChildren(
       el(
         "table",
@@ -87,7 +107,7 @@ export function mountCompare(main, ctx, toolpathId) {
         el(
           "thead",
           {},
-          el("tr", {}, ...["job", "mode", "TTP max (µm)", "TTP mean (µm)", "TORI max (mrad)", "TORI mean (mrad)", "TTP max reduction", "TTP mean reduction", "oscillating"].map((h) => el("th", { scope: "col" }, h))),
+          el("tr", {}, ...["job", "mode", "TTP max (µm)", "TTP mean (µm)", "TORI max (mrad)", "TORI mean (mrad)", "TTP max reduction (%)", "TTP mean reduction (%)", "oscillating"].map((h) => el("th", { scope: "col" }, h))),
         ),
         el(
           "tbody",
@@ -99,12 +119,12 @@ export function mountCompare(main, ctx, toolpathId) {
               {},
               el("td", {}, el("a", { href: `#/jobs/${j.id}` }, shortId(j.id))),
               el("td", {}, modeLabel(j)),
-              el("td", { class: "num" }, fmt(m.ttp_contour_max_um, 2)),
-              el("td", { class: "num" }, fmt(m.ttp_contour_mean_um, 2)),
-              el("td", { class: "num" }, fmt(m.tori_contour_max_mrad, 4)),
-              el("td", { class: "num" }, fmt(m.tori_contour_mean_mrad, 4)),
-              el("td", { class: "num" }, j.mode === "none" ? "–" : red(m.ttp_contour_max_um, base?.ttp_contour_max_um)),
-              el("td", { class: "num" }, j.mode === "none" ? "–" : red(m.ttp_contour_mean_um, base?.ttp_contour_mean_um)),
+              numCell(m.ttp_contour_max_um, 2),
+              numCell(m.ttp_contour_mean_um, 2),
+              numCell(m.tori_contour_max_mrad, 4),
+              numCell(m.tori_contour_mean_mrad, 4),
+              j.mode === "none" ? el("td", { class: "num" }, "–") : red(m.ttp_contour_max_um, base?.ttp_contour_max_um),
+              j.mode === "none" ? el("td", { class: "num" }, "–") : red(m.ttp_contour_mean_um, base?.ttp_contour_mean_um),
               el("td", {}, m.oscillating ? "yes" : "no"),
             );
           }),
@@ -127,16 +147,15 @@ export function mountCompare(main, ctx, toolpathId) {
         [toriBox, "compare-tori", "tori_contour_mrad", "mrad", 4, "TORI contour error over time"],
       ]) {
         const joined = joinTables(withData.map((j) => [traces.get(j.id).t_s, traces.get(j.id)[field]]));
-        charts.push(
-          lineChart(box, name, {
-            title,
-            xLabel: "job time (s)",
-            x: joined[0],
-            series: withData.map((j, n) => ({ label: label(j), unit, digits, scale: "y", color: COLORS[n % COLORS.length], data: joined[n + 1] })),
-            scales: { y: { label: `${field.startsWith("ttp") ? "TTP" : "TORI"} contour error (${unit})` } },
-            height: 260,
-          }),
-        );
+        const chart = lineChart(box, name, {
+          title,
+          xLabel: "job time (s)",
+          x: joined[0],
+          series: withData.map((j, n) => ({ label: label(j), unit, digits, scale: "y", color: COLORS[n % COLORS.length], data: joined[n + 1] })),
+          scales: { y: { label: `${field.startsWith("ttp") ? "TTP" : "TORI"} contour error (${unit})`, fromZero: true } },
+          height: 260,
+        });
+        charts.push({ ...chart, name });
       }
     }
     if ((await ctx.plotly()) && !life.stopped) {
@@ -150,8 +169,8 @@ export function mountCompare(main, ctx, toolpathId) {
       plot(overlay, data, {
         height: 460,
         title: { text: `Top view, contour deviation drawn × ${g}` },
-        xaxis: { title: { text: "X (mm)" } },
-        yaxis: { title: { text: "Y (mm)" }, scaleanchor: "x" },
+        xaxis: mmAxis("X (mm)", data.map((d) => d.x)),
+        yaxis: { ...mmAxis("Y (mm)", data.map((d) => d.y)), scaleanchor: "x" },
         legend: { orientation: "h", y: -0.2 },
       });
     }

@@ -2,8 +2,9 @@
 // (top and side view, 3-D with WebGL), contour error along the path and over time, and per
 // axis the command, pre-compensated command, applied command and measured position.
 
-import { get, post, errorText, el, fmt, shortId, modeLabel, localTime, TERMINAL, limitTable, toolpathNames, ViewLife } from "./api.js";
-import { lineChart, plot, webglAvailable, exaggerated, gainSelect, gainOf } from "./charts.js";
+import { API, get, post, errorText, el, fmt, fmtFeed, numCell, shortId, modeLabel, localTime, TERMINAL, limitTable, toolpathNames, toolpathsById, ViewLife } from "./api.js";
+import { lineChart, plot, plotlyPng, mmAxis, webglAvailable, exaggerated, gainSelect, gainOf } from "./charts.js";
+import { exportBar, pngButton, rowsCsvButton, samplesCsvLinks, tableCsvButton } from "./exports.js";
 
 const LIST_REFRESH_MS = 2000;
 const JOB_REFRESH_MS = 1000;
@@ -11,6 +12,12 @@ const TRACE_REFRESH_MS = 2000;
 const TRACE_POINTS = 2000;
 const PLANNED_POINTS = 2000;
 const ROLE_COLORS = { command: "#8c959f", precomp: "#8250df", applied: "#bc4c00", measured: "#0969da" };
+
+/** `chart` once drawn; an export before the first trace arrives says so. */
+function drawn(chart) {
+  if (!chart) throw new Error("the chart is not drawn yet");
+  return chart;
+}
 
 function stateBadge(state) {
   const cls = state === "done" ? "ok" : state === "failed" ? "bad" : state === "cancelled" ? "warn" : "busy";
@@ -117,7 +124,7 @@ function figuresTable(report) {
     "table",
     { class: "list figures", id: "job-figures" },
     el("caption", {}, "Headline figures"),
-    el("thead", {}, el("tr", {}, el("th", { scope: "col" }, ""), ...cols.map(([, h]) => el("th", { scope: "col" }, h)), el("th", { scope: "col" }, "oscillating"))),
+    el("thead", {}, el("tr", {}, el("th", { scope: "col" }, "source"), ...cols.map(([, h]) => el("th", { scope: "col" }, h)), el("th", { scope: "col" }, "oscillating"))),
     el(
       "tbody",
       {},
@@ -126,7 +133,7 @@ function figuresTable(report) {
           "tr",
           {},
           el("th", { scope: "row" }, label),
-          ...cols.map(([k, , d]) => el("td", { class: "num" }, fmt(r?.[k], d))),
+          ...cols.map(([k, , d]) => numCell(r?.[k], d)),
           el("td", {}, r && "oscillating" in r ? (r.oscillating ? "yes" : "no") : "–"),
         ),
       ),
@@ -157,10 +164,14 @@ export function mountJob(main, ctx, jobId) {
   const diffMode = el("select", { id: "axis-mode" }, el("option", { value: "abs" }, "positions (mm, deg)"), el("option", { value: "diff" }, "minus the interpolated command (µm, mdeg)"));
   const top = el("div", { class: "plotly", id: "plot-top", role: "img", "aria-label": "top view of planned and actual tool-tip path" });
   const side = el("div", { class: "plotly", id: "plot-side", role: "img", "aria-label": "side view of planned and actual tool-tip path" });
-  const view3d = el("div", { class: "plotly", id: "plot-3d", hidden: true, role: "img", "aria-label": "3-D view of the tool-tip path" });
+  const view3d = el("div", { class: "plotly", id: "plot-3d", role: "img", "aria-label": "3-D view of the tool-tip path" });
   const contourBox = el("div", { class: "chart", id: "chart-job-contour" });
   const axesBox = el("div", { class: "axis-charts", id: "job-axis-charts" });
   const pathNote = el("p", { class: "small", id: "path-note" });
+  const short = shortId(jobId);
+  const dataExports = el("div", { class: "export", id: "job-exports" });
+  const plotlyButton = (node, name, what) => pngButton(() => plotlyPng(node), `job-${short}-${name}.png`, what, node.id);
+  const view3dBox = el("div", { hidden: true }, view3d, exportBar(plotlyButton(view3d, "3d-view", "the 3-D view")));
 
   const section = el(
     "section",
@@ -171,6 +182,8 @@ export function mountJob(main, ctx, jobId) {
     info,
     warnings,
     figures,
+    el("h3", {}, "Data"),
+    dataExports,
     el("h3", {}, "Tool-tip path: planned vs actual, coloured by TTP contour error"),
     el(
       "p",
@@ -181,23 +194,40 @@ export function mountJob(main, ctx, jobId) {
       el("label", { for: "path-3d" }, show3d, " 3-D view", webglAvailable() ? "" : " (needs WebGL, not available here)"),
     ),
     pathNote,
-    el("div", { class: "two" }, top, side),
-    view3d,
+    el(
+      "div",
+      { class: "two" },
+      el("div", {}, top, exportBar(plotlyButton(top, "top-view", "the top view"))),
+      el("div", {}, side, exportBar(plotlyButton(side, "side-view", "the side view"))),
+    ),
+    view3dBox,
     el("h3", {}, "Contour error over time"),
     contourBox,
+    exportBar(pngButton(() => drawn(contourChart).png(), `job-${short}-contour-error.png`, "the contour error chart", "job-contour")),
     el("h3", {}, "Axes: command, pre-compensated command, applied command, measured"),
     el("p", { class: "controls" }, el("label", { for: "axis-mode" }, "Show "), diffMode),
     axesBox,
   );
   main.append(section);
 
-  function renderInfo(names) {
+  function feedText(tp) {
+    const programmed = tp?.summary?.feed_mm_per_s;
+    const peak = plan?.result?.interpolation?.tip_feed_max_mm_per_s;
+    const parts = [];
+    if (programmed !== undefined) parts.push(`${fmtFeed(programmed)} programmed`);
+    if (peak !== undefined) parts.push(`tool-tip feed up to ${fmtFeed(peak)} in the plan`);
+    return parts.length ? parts.join(" · ") : "–";
+  }
+
+  function renderInfo(tps) {
     const row = (k, v) => [el("dt", {}, k), el("dd", {}, v)];
+    const tp = tps.get(job.toolpath_id);
     badge.replaceChildren(stateBadge(job.state));
     info.replaceChildren(
-      ...row("toolpath", job.toolpath_id ? el("a", { href: `#/compare/${job.toolpath_id}` }, `${names.get(job.toolpath_id) ?? shortId(job.toolpath_id)} (compare jobs)`) : "–"),
+      ...row("toolpath", job.toolpath_id ? el("a", { href: `#/compare/${job.toolpath_id}` }, `${tp?.name ?? shortId(job.toolpath_id)} (compare jobs)`) : "–"),
       ...row("machine", el("a", { href: `#/machine/${job.machine_id}` }, job.machine_id)),
       ...row("mode", modeLabel(job)),
+      ...row("feed", el("span", { id: "job-feed" }, feedText(tp))),
       ...row("plan", job.plan_id ? `${shortId(job.plan_id)}${job.model_version_id ? ` (model version ${job.model_version_id})` : ""}` : "–"),
       ...row("progress", `${fmt(job.progress_pct, 1, "%")} · ${job.cycles_received ?? 0} of ${job.cycles_planned ?? "?"} cycles received`),
       ...row("gaps (cycles)", job.gaps?.length ? JSON.stringify(job.gaps) : "none"),
@@ -211,16 +241,62 @@ export function mountJob(main, ctx, jobId) {
     cancel.hidden = TERMINAL.has(job.state);
     if (job.report) {
       const lim = job.report.command_limits;
+      const table = figuresTable(job.report);
+      const limits = lim
+        ? limitTable("job-limits", "Command limits: peak use per axis (> 1 exceeds the limit)", [
+            ["planned", lim.planned],
+            ["applied", lim.applied],
+          ])
+        : null;
       figures.replaceChildren(
-        figuresTable(job.report),
-        ...(lim
-          ? [limitTable("job-limits", "Command limits: peak use per axis (> 1 exceeds the limit)", [
-              ["planned", lim.planned],
-              ["applied", lim.applied],
-            ])]
-          : []),
+        table,
+        exportBar(tableCsvButton(table, `job-${short}-figures.csv`, "the headline figures")),
+        ...(limits ? [limits, exportBar(tableCsvButton(limits, `job-${short}-command-limits.csv`, "the command-limit use"))] : []),
       );
     }
+    renderExports();
+  }
+
+  let exportsKey = "";
+  function renderExports() {
+    const cycles = Math.max(job.cycles_planned ?? 0, job.cycles_received ?? 0);
+    const key = `${cycles}|${Boolean(trace?.count)}`;
+    if (key === exportsKey) return; // keep the links (and keyboard focus) as they are
+    exportsKey = key;
+    const items = [];
+    if (cycles > 0) {
+      items.push(...samplesCsvLinks(API, jobId, cycles), el("span", { class: "small" }, " every stored cycle, all ST_TwinSample members, SI units (m, rad, s) "));
+    }
+    if (trace?.count) {
+      items.push(rowsCsvButton(traceRows, `job-${short}-plotted.csv`, "the plotted data", "Plotted data CSV"), el("span", { class: "small" }, " the plotted points: tool tip, contour error and axes in mm, deg, µm, mrad"));
+    }
+    dataExports.replaceChildren(...(items.length ? items : [el("span", { class: "small" }, "No samples yet.")]));
+  }
+
+  /** The plotted trace as rows (header first): job time, cycle, tool tip (reference, actual,
+   *  foot point), contour error and per axis the four commands and positions. */
+  function traceRows() {
+    const t = trace;
+    const xyz = ["X", "Y", "Z"];
+    const header = ["t_s", "cycle"];
+    const cols = [t.t_s, t.cycle];
+    for (const [key, name] of [["tip_ref_mm", "ref"], ["tip_act_mm", "act"], ["tip_foot_mm", "foot"]]) {
+      xyz.forEach((a, k) => {
+        header.push(`tip_${name}_${a}_mm`);
+        cols.push(t[key][k]);
+      });
+    }
+    header.push("ttp_contour_um", "tori_contour_mrad");
+    cols.push(t.ttp_contour_um, t.tori_contour_mrad);
+    for (const a of t.axes) {
+      for (const k of ["command", "precomp", "applied", "actual"]) {
+        header.push(`${a.name}_${k === "actual" ? "measured" : k}_${a.unit}`);
+        cols.push(a[k]);
+      }
+    }
+    const rows = [header];
+    for (let n = 0; n < t.count; n++) rows.push(cols.map((c) => c[n]));
+    return rows;
   }
 
   function renderWarnings() {
@@ -259,21 +335,22 @@ export function mountJob(main, ctx, jobId) {
     if (!trace?.count || !(await ctx.plotly()) || life.stopped) return;
     const common = { height: 420, legend: { orientation: "h", y: -0.2 } };
     const g = gainOf(gain, [trace]);
-    plot(top, pathTraces([0, 1], g), { ...common, title: { text: "Top view (X–Y)" }, xaxis: { title: { text: "X (mm)" } }, yaxis: { title: { text: "Y (mm)" }, scaleanchor: "x" } });
-    plot(side, pathTraces([0, 2], g), { ...common, title: { text: "Side view (X–Z)" }, xaxis: { title: { text: "X (mm)" } }, yaxis: { title: { text: "Z (mm)" } } });
+    const ex = exaggerated(trace, g);
+    const p = planned ?? trace.tip_ref_mm;
+    const axis = (k, title) => mmAxis(title, [p[k], ex[k]]);
+    plot(top, pathTraces([0, 1], g), { ...common, title: { text: "Top view (X–Y)" }, xaxis: axis(0, "X (mm)"), yaxis: { ...axis(1, "Y (mm)"), scaleanchor: "x" } });
+    plot(side, pathTraces([0, 2], g), { ...common, title: { text: "Side view (X–Z)" }, xaxis: axis(0, "X (mm)"), yaxis: axis(2, "Z (mm)") });
     pathNote.textContent = `${trace.count} of ${trace.samples} samples (one in ${trace.every}). The actual path is drawn with its contour deviation (from the nearest point of the reference path) × ${g}, so that µm errors show at mm scale.`;
-    view3d.hidden = !show3d.checked;
+    view3dBox.hidden = !show3d.checked;
     if (show3d.checked) {
-      const ex = exaggerated(trace, g);
-      const p = planned ?? trace.tip_ref_mm;
       plot(
-          view3d,
-          [
-            { type: "scatter3d", mode: "lines", x: p[0], y: p[1], z: p[2], name: "planned", line: { color: "#777", width: 2 } },
-            { type: "scatter3d", mode: "lines", x: ex[0], y: ex[1], z: ex[2], name: `actual (× ${g})`, line: { color: trace.ttp_contour_um, colorscale: "Viridis", width: 5, showscale: true, colorbar: { title: { text: "TTP (µm)" } } } },
-          ],
-          { height: 520, title: { text: "3-D" }, legend: { orientation: "h", y: -0.05 }, scene: { xaxis: { title: { text: "X (mm)" } }, yaxis: { title: { text: "Y (mm)" } }, zaxis: { title: { text: "Z (mm)" } }, aspectmode: "data" } },
-        );
+        view3d,
+        [
+          { type: "scatter3d", mode: "lines", x: p[0], y: p[1], z: p[2], name: "planned", line: { color: "#777", width: 2 } },
+          { type: "scatter3d", mode: "lines", x: ex[0], y: ex[1], z: ex[2], name: `actual (× ${g})`, line: { color: trace.ttp_contour_um, colorscale: "Viridis", width: 5, showscale: true, colorbar: { title: { text: "TTP (µm)" } } } },
+        ],
+        { height: 520, title: { text: "3-D" }, legend: { orientation: "h", y: -0.05 }, scene: { xaxis: { title: { text: "X (mm)" } }, yaxis: { title: { text: "Y (mm)" } }, zaxis: { title: { text: "Z (mm)" } }, aspectmode: "data" } },
+      );
     }
   }
 
@@ -289,7 +366,7 @@ export function mountJob(main, ctx, jobId) {
         { label: "TTP", unit: "µm", digits: 2, scale: "um", color: "#d1242f", data: ys[0] },
         { label: "TORI", unit: "mrad", digits: 4, scale: "mrad", color: "#1f6feb", data: ys[1] },
       ],
-      scales: { um: { label: "TTP contour error (µm)" }, mrad: { label: "TORI contour error (mrad)", side: 1 } },
+      scales: { um: { label: "TTP contour error (µm)", fromZero: true }, mrad: { label: "TORI contour error (mrad)", side: 1, fromZero: true } },
     });
   }
 
@@ -319,14 +396,15 @@ export function mountJob(main, ctx, jobId) {
       const { unit, series } = axisSeries(a);
       if (axisCharts[n]) return axisCharts[n].setData(trace.t_s, series.map((s) => s.data));
       const box = el("div", { class: "chart", id: `chart-axis-${a.name}` });
-      axesBox.append(box);
-      axisCharts[n] = lineChart(box, `job-axis-${a.name}`, {
+      const name = `job-axis-${a.name}`;
+      axesBox.append(box, exportBar(pngButton(() => drawn(axisCharts[n]).png(), `job-${short}-axis-${a.name}.png`, `the axis ${a.name} chart`, name)));
+      axisCharts[n] = lineChart(box, name, {
         title: `Axis ${a.name}`,
         xLabel: "job time (s)",
         x: trace.t_s,
         series,
-        scales: { y: { label: `${a.name} (${unit})` } },
-        height: 200,
+        scales: { y: { label: `${a.name} (${unit})`, unit } },
+        height: 220,
       });
     });
   }
@@ -345,15 +423,16 @@ export function mountJob(main, ctx, jobId) {
     planned = [0, 1, 2].map((k) => tips.map((p) => p[k] * 1000));
   }
 
-  let names = new Map();
+  let tps = new Map();
   async function refresh() {
     try {
       job = await get(`/jobs/${jobId}`, { signal });
       if (life.stopped) return;
-      renderInfo(names);
+      renderInfo(tps);
       if (job.plan_id && (!plan || plan.state !== "done" || plan.id !== job.plan_id)) {
         plan = await get(`/plans/${job.plan_id}`, { signal });
         renderWarnings();
+        renderInfo(tps); // the plan's feed
       }
       await loadPlanned();
       const terminal = TERMINAL.has(job.state);
@@ -366,6 +445,7 @@ export function mountJob(main, ctx, jobId) {
         trace = await get(`/jobs/${jobId}/trace?max_points=${TRACE_POINTS}`, { signal });
         if (life.stopped) return;
         redrawAll();
+        renderExports();
         section.dataset.traceState = trace.state; // what the plots show, for tests
         section.dataset.traceSamples = String(trace.samples ?? 0);
       }
@@ -397,8 +477,8 @@ export function mountJob(main, ctx, jobId) {
     }
   });
 
-  toolpathNames(signal).then((n) => {
-    names = n;
+  toolpathsById(signal).then((t) => {
+    tps = t;
     refresh();
   });
   return () => {

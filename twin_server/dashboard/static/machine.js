@@ -5,6 +5,7 @@
 
 import { get, post, errorText, el, fmt, shortId, modeLabel, ViewLife } from "./api.js";
 import { StripChart, AXIS_COLORS } from "./charts.js";
+import { exportBar, pngButton } from "./exports.js";
 
 const POLL_MS = 100;
 const JOB_POLL_MS = 1000;
@@ -96,9 +97,14 @@ export function mountMachine(main, ctx, machineId) {
       el("thead", {}, el("tr", {}, el("th", { scope: "col" }, "axis"), el("th", { scope: "col" }, "position"), el("th", { scope: "col" }, "unit"), el("th", { scope: "col" }, "following error"), el("th", { scope: "col" }, "unit"))),
       el("tbody", {}, ...axisRows),
     ),
-    el("div", { class: "chart", id: "chart-contour" }),
-    el("div", { class: "chart", id: "chart-fe-linear" }),
-    el("div", { class: "chart", id: "chart-fe-rotary" }),
+    ...[
+      ["chart-contour", "live-contour", "contour-error", "the contour error chart"],
+      ["chart-fe-linear", "live-fe-linear", "following-error-xyz", "the X, Y, Z following error chart"],
+      ["chart-fe-rotary", "live-fe-rotary", "following-error-ac", "the A, C following error chart"],
+    ].flatMap(([box, name, file, what]) => [
+      el("div", { class: "chart", id: box }),
+      exportBar(pngButton(() => chartNamed(name).png(), `machine-${id}-${file}.png`, what, name)),
+    ]),
   );
   main.append(section);
 
@@ -112,7 +118,7 @@ export function mountMachine(main, ctx, machineId) {
           { label: "TTP", unit: "µm", digits: 2, scale: "um", color: "#d1242f" },
           { label: "TORI", unit: "mrad", digits: 4, scale: "mrad", color: "#1f6feb" },
         ],
-        scales: { um: { label: "TTP contour error (µm)" }, mrad: { label: "TORI contour error (mrad)", side: 1 } },
+        scales: { um: { label: "TTP contour error (µm)", fromZero: true }, mrad: { label: "TORI contour error (mrad)", side: 1, fromZero: true } },
         windowS: WINDOW_S,
         capacity: 400,
       }),
@@ -133,6 +139,11 @@ export function mountMachine(main, ctx, machineId) {
     );
   }
   const [contourChart, feLinear, feRotary] = charts;
+  function chartNamed(name) {
+    const c = charts.find((x) => x.name === name);
+    if (!c) throw new Error("the charting library is not installed");
+    return c;
+  }
 
   // ------------------------------------------------------------------ state
   const life = new ViewLife();
