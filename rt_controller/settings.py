@@ -12,9 +12,10 @@ import os
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import Field, ValidationError, field_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from rt_controller.ads.admission import check_exposure
 from shared.errors import ConfigError
 from shared.machine import Machine
 from shared.machine_file import load_machine, load_plant
@@ -53,12 +54,30 @@ class RtSettings(BaseSettings):
         (about 270 MB with numpy and scipy loaded) for little gain on a host without swap.
     lateness_window_s : float
         Window of the status' p99 lateness, s.
-    max_connections, max_frame_bytes, max_notifications_per_client : int
-        ADS server limits (see ``AdsServerConfig``).
+    max_connections, max_connections_per_host, max_frame_bytes : int
+        ADS server limits (see ``AdsServerConfig``, docs/robustness-ads.md).
+    idle_timeout_s, evict_idle_s : float
+        ADS connection idle timeout and the idle time after which a connection gives way to
+        a new one at a connection limit, s.
     allowed_net_ids, allowed_hosts : tuple of str
-        ADS admission lists; empty = all.
-    notification_min_cycle_ms : float
-        Shortest ADS notification cycle, ms.
+        ADS admission lists; empty NetIds = all, empty hosts = loopback peers only.
+    allow_any_host : bool
+        Accept ADS connections from any host without an allow-list (needed to bind beyond
+        loopback without ``allowed_hosts``; logged as a warning).
+    max_notifications_per_client, max_handles_per_client, max_sum_commands : int
+        ADS per-connection and per-request counts.
+    write_buffer_high_bytes, max_reply_bytes, max_buffered_bytes : int
+        ADS output bounds: per connection, per reply, server-wide.
+    max_frames_per_turn : int
+        ADS frames of one connection answered per event-loop turn.
+    max_symbol_name_bytes, symbol_path_cache_entries : int
+        Longest name in a by-name request; array-element paths cached.
+    max_notification_sample_bytes, max_notification_bytes_per_client : int
+        ADS notification sizes: one sample, all of a connection's.
+    notification_bytes_per_s, notification_checks_per_s : int
+        ADS notification budget per connection and second.
+    notification_min_cycle_ms, notification_first_delay_ms : float
+        Shortest ADS notification cycle; delay of a new notification's first sample, ms.
     ready_timeout_s : float
         Time both children get to come up, s.
     shutdown_timeout_s : float
@@ -88,12 +107,29 @@ class RtSettings(BaseSettings):
     sched_priority: Annotated[int, Field(ge=0, le=99)] = 80
     lock_memory: bool = False
     lateness_window_s: PositiveSeconds = 10.0
-    max_connections: Annotated[int, Field(ge=1)] = 16
+    max_connections: Annotated[int, Field(ge=1)] = 32
+    max_connections_per_host: Annotated[int, Field(ge=1)] = 16
+    idle_timeout_s: PositiveSeconds = 60.0
+    evict_idle_s: PositiveSeconds = 1.0
     max_frame_bytes: Annotated[int, Field(ge=64)] = 1 << 20
     max_notifications_per_client: Annotated[int, Field(ge=1)] = 550
+    max_handles_per_client: Annotated[int, Field(ge=1)] = 1000
+    max_sum_commands: Annotated[int, Field(ge=1)] = 500
+    write_buffer_high_bytes: Annotated[int, Field(ge=1)] = 256 << 10
+    max_reply_bytes: Annotated[int, Field(ge=1)] = 2 << 20
+    max_buffered_bytes: Annotated[int, Field(ge=1)] = 8 << 20
+    max_frames_per_turn: Annotated[int, Field(ge=1)] = 64
+    max_symbol_name_bytes: Annotated[int, Field(ge=1)] = 255
+    symbol_path_cache_entries: Annotated[int, Field(ge=0)] = 4096
+    max_notification_sample_bytes: Annotated[int, Field(ge=1)] = 64 << 10
+    max_notification_bytes_per_client: Annotated[int, Field(ge=1)] = 256 << 10
+    notification_bytes_per_s: Annotated[int, Field(ge=1)] = 2 << 20
+    notification_checks_per_s: Annotated[int, Field(ge=1)] = 5000
     allowed_net_ids: tuple[str, ...] = ()
     allowed_hosts: tuple[str, ...] = ()
+    allow_any_host: bool = False
     notification_min_cycle_ms: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.0
+    notification_first_delay_ms: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 5.0
     ready_timeout_s: PositiveSeconds = 30.0
     shutdown_timeout_s: PositiveSeconds = 5.0
     loop_stall_s: PositiveSeconds = 5.0
@@ -106,6 +142,14 @@ class RtSettings(BaseSettings):
     def _ip(cls, value: str) -> str:
         ipaddress.ip_address(value)
         return value
+
+    @model_validator(mode="after")
+    def _exposure(self) -> RtSettings:
+        try:
+            check_exposure(self.bind_host, self.allowed_hosts, self.allow_any_host)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        return self
 
     @property
     def net_id(self) -> str:

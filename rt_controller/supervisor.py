@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import logging
 import os
 import signal
@@ -267,17 +268,9 @@ def server_child_main(argv: Sequence[str]) -> int:
         die_with_parent(args.parent)
     from rt_controller.ads.server import AdsServerConfig, run_server
 
-    config = AdsServerConfig(
-        bind_host=settings.bind_host,
-        tcp_port=settings.tcp_port,
-        ams_net_id=settings.ams_net_id,
-        max_connections=settings.max_connections,
-        max_frame_bytes=settings.max_frame_bytes,
-        max_notifications_per_client=settings.max_notifications_per_client,
-        allowed_net_ids=settings.allowed_net_ids,
-        allowed_hosts=settings.allowed_hosts,
-        notification_min_cycle_ms=settings.notification_min_cycle_ms,
-    )
+    # Every ADS server setting has the same name in RtSettings.
+    names = [f.name for f in dataclasses.fields(AdsServerConfig)]
+    config = AdsServerConfig(**{n: getattr(settings, n) for n in names})
     run_server(config, args.image)
     return 0
 

@@ -8,9 +8,16 @@ I/O, so it is tested without sockets; it never raises: every failure is an ADS r
 Routing by AMS target port: 851 (``PORT_TC3PLC1``) is the PLC runtime with the contract's
 symbols; 10000 (``PORT_SYSTEMSERVICE``) answers ReadState (RUN), ReadDeviceInfo and the
 extended system state (Read IG 0xF0, IO 0, 16 bytes) that ads-client polls; any other port
-answers 0x6 (target port not found) in the AMS header. A request whose source NetId is not
-in the allow-list answers 0x6 the same way. An unknown ADS command answers 0x8 in the AMS
-header; a payload that does not match its command's layout answers 0x705 in the result.
+answers 0x6 (target port not found) in the AMS header. A request addressed to another AMS
+NetId than the server's answers 0x7 (target machine not found, what a TwinCAT router answers
+for a NetId it has no route to) in the AMS header. A request whose source NetId is not in the
+allow-list answers 0x6 the same way. An unknown ADS command answers 0x8 in the AMS header; a
+payload that does not match its command's layout answers 0x705 in the result.
+
+Replies are bounded before they are built: one longer than ``max_reply_bytes`` answers 0x705
+(sum reads are checked from their entries' lengths, before anything is allocated); one longer
+than ``LARGE_REPLY_BYTES`` is built only if ``reply_room(size)`` says the server's output
+budget has room for it, else it answers 0x707 (device not ready: retry).
 """
 
 from __future__ import annotations
@@ -38,14 +45,21 @@ from rt_controller.ads.codec import (
     decode_write_control_request,
     decode_write_request,
     encode_add_device_notification_response,
+    encode_data_reply_frame,
     encode_delete_device_notification_response,
     encode_error_response,
     encode_read_device_info_response,
     encode_read_state_response,
+    encode_reply_frame,
     encode_response_frame,
     encode_response_frame_with_data,
+    encode_result_reply_frame,
+    encode_state_reply_frame,
     encode_write_control_response,
     encode_write_response,
+    unpack_ams_header,
+    unpack_index_head,
+    unpack_read_write_head,
 )
 from rt_controller.ads.constants import (
     ADSIGRP_DEVICE_DATA,
@@ -58,21 +72,22 @@ from rt_controller.ads.constants import (
     MAX_ADS_SUB_COMMANDS,
     PORT_SYSTEMSERVICE,
     PORT_TC3PLC1,
-    STATE_FLAGS_RESPONSE,
     AdsCommand,
     AdsErrorCode,
     AdsState,
 )
 from rt_controller.ads.notifications import ClientNotifications, Notifier
-from rt_controller.ads.symbols import SYMBOL_VERSION, HandleTable, PlcMemory
+from rt_controller.ads.symbols import DEFAULT_MAX_HANDLES, SYMBOL_VERSION, HandleTable, PlcMemory
 from rt_controller.image import SERVER_HEARTBEAT_OFFSET
 from shared.ads_contract import INDEX_GROUP_PLC_MEMORY
 from shared.errors import ProtocolError
 
 __all__ = [
+    "DEFAULT_MAX_REPLY_BYTES",
     "DEVICE_NAME",
     "DEVICE_VERSION",
     "INDEX_GROUP_SYSTEM_STATE_EX",
+    "LARGE_REPLY_BYTES",
     "ConnectionState",
     "Dispatcher",
     "RateLimitedLog",
@@ -86,6 +101,10 @@ DEVICE_VERSION = (0, 1, 0)
 SYSTEM_DEVICE_NAME = "contour-twin"
 #: AMS port 10000: extended TwinCAT system state (ads-client ``readTcSystemExtendedState``).
 INDEX_GROUP_SYSTEM_STATE_EX = 0xF0
+#: Default for ``max_reply_bytes``: room for a read of the whole process image (1.70 MB).
+DEFAULT_MAX_REPLY_BYTES = 2 << 20
+#: Replies longer than this ask the server's output budget first (``reply_room``).
+LARGE_REPLY_BYTES = 64 << 10
 
 _E = AdsErrorCode
 _OK = int(_E.NO_ERROR)
@@ -97,28 +116,21 @@ _NOT_FOUND = int(_E.SYMBOL_NOT_FOUND)
 _BAD_PARAMETER = int(_E.INVALID_PARAMETER)
 _DEVICE_ERROR = int(_E.DEVICE_ERROR)
 _NO_PORT = int(_E.TARGET_PORT_NOT_FOUND)
+_NO_ROUTE = int(_E.TARGET_MACHINE_NOT_FOUND)
+_NOT_READY = int(_E.NOT_READY)
 _UNKNOWN_COMMAND = int(_E.UNKNOWN_COMMAND_ID)
 _BAD_AMS_LENGTH = int(_E.INVALID_AMS_LENGTH)
 
 _U32 = struct.Struct("<I")
 _U32_U32 = struct.Struct("<II")
 _U64 = struct.Struct("<Q")
-_AMS = struct.Struct("<6sH6sHHHIII")
 _READ = int(AdsCommand.READ)
 _WRITE = int(AdsCommand.WRITE)
 _READ_WRITE = int(AdsCommand.READ_WRITE)
 _READ_STATE = int(AdsCommand.READ_STATE)
 _READ_DEVICE_INFO = int(AdsCommand.READ_DEVICE_INFO)
-_IG_IO_LEN = struct.Struct("<III")
-_IG_IO_RLEN_WLEN = struct.Struct("<IIII")
-# Whole reply frames: AMS/TCP prefix, AMS header, then result (+ length for data replies).
-_REPLY_HEAD = struct.Struct("<HI6sH6sHHHIII")
-_WRITE_REPLY = struct.Struct("<HI6sH6sHHHIIII")
-_STATE_REPLY = struct.Struct("<HI6sH6sHHHIIIIHH")
-_DATA_REPLY_HEAD = struct.Struct("<HI6sH6sHHHIIIII")
-_RESPONSE = STATE_FLAGS_RESPONSE
-# Replies up to this size are built by concatenation, larger ones by one copy into a buffer.
-_SMALL_REPLY = 1024
+# Reads of plain PLC memory up to this size are answered straight from the image.
+_FAST_READ_BYTES = 1024
 _DEVICE_DATA = struct.Struct("<HH")
 # adsState, deviceState, restartIndex, version, revision, build, platform, osType, flags, spare
 _SYSTEM_STATE_EX = struct.Struct("<HHHBBHBBHH")
@@ -199,6 +211,15 @@ class Dispatcher:
         Per-connection limits (0x716 beyond).
     max_sum_commands : int
         Most sub-commands in one sum request (0xF080-0xF082), Beckhoff: 500.
+    net_id : bytes or None
+        The server's raw 6-byte AMS NetId: requests addressed elsewhere answer 0x7. None
+        accepts any target NetId.
+    max_reply_bytes : int
+        Longest reply data (result and length fields excluded); longer answers 0x705.
+    reply_room : callable or None
+        ``reply_room(size)``: True if the server's output budget can take a reply of
+        ``size`` bytes now (asked for replies over ``LARGE_REPLY_BYTES``); False answers
+        0x707. None: always room.
     clock_ns : callable
         Monotonic ns for the server heartbeat in the image header.
     """
@@ -209,13 +230,19 @@ class Dispatcher:
         notifier: Notifier,
         *,
         allowed_net_ids: Iterable[bytes] = (),
-        max_handles_per_client: int = 10_000,
+        max_handles_per_client: int = DEFAULT_MAX_HANDLES,
         max_notifications_per_client: int = 550,
         max_sum_commands: int = MAX_ADS_SUB_COMMANDS,
+        net_id: bytes | None = None,
+        max_reply_bytes: int = DEFAULT_MAX_REPLY_BYTES,
+        reply_room: Callable[[int], bool] | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
         self.memory = memory
         self.notifier = notifier
+        self.net_id = net_id
+        self.max_reply_bytes = max_reply_bytes
+        self._reply_room = reply_room
         self.allowed_net_ids = frozenset(allowed_net_ids)
         self.max_handles_per_client = max_handles_per_client
         self.max_notifications_per_client = max_notifications_per_client
@@ -269,64 +296,62 @@ class Dispatcher:
         size = len(packet) - AMS_HEADER_SIZE
         if size < 0:
             return None  # the framer guarantees 32 bytes; nothing to address a reply to
-        tnet, tport, snet, sport, command, flags, dlen, _, invoke = _AMS.unpack_from(packet)
+        tnet, tport, snet, sport, command, flags, dlen, _, invoke = unpack_ams_header(packet)
         self._stamp_heartbeat(self._clock_ns())
         if (
             tport == PORT_TC3PLC1
             and dlen == size
             and not flags & ADSSTATEFLAG_REQRESP
+            and (self.net_id is None or tnet == self.net_id)
             and (not self.allowed_net_ids or snet in self.allowed_net_ids)
         ):
             try:
                 if command == _READ and size == 12:
-                    group, offset, length = _IG_IO_LEN.unpack_from(packet, AMS_HEADER_SIZE)
+                    group, offset, length = unpack_index_head(packet, AMS_HEADER_SIZE)
                     end = offset + length
                     if (
                         group == INDEX_GROUP_PLC_MEMORY
                         and end <= self._image_size
-                        and length <= _SMALL_REPLY
+                        and length <= _FAST_READ_BYTES
                         and (offset >= self._status_end or end <= self._status_start)
                     ):
                         # Plain PLC memory (not the seqlocked status): straight from the image.
-                        head = _DATA_REPLY_HEAD.pack(
-                            0, 40 + length, snet, sport, tnet, tport, command, _RESPONSE,
-                            8 + length, 0, invoke, 0, length,
-                        )  # fmt: skip
-                        return head + self._mem[offset:end]
-                    code, value = self._read_group(conn, group, offset, length)
-                    return _data_reply(tnet, tport, snet, sport, command, invoke, code, value)
+                        return encode_data_reply_frame(
+                            tnet, tport, snet, sport, command, invoke, 0, self._mem[offset:end]
+                        )
+                    code, value = self._fit(*self._read_group(conn, group, offset, length))
+                    return encode_data_reply_frame(
+                        tnet, tport, snet, sport, command, invoke, code, value
+                    )
                 if command == _READ_STATE and size == 0:
-                    return _STATE_REPLY.pack(
-                        0, 40, snet, sport, tnet, tport, command, _RESPONSE, 8, 0, invoke,
-                        0, self.ads_state, self.device_state,
+                    return encode_state_reply_frame(
+                        tnet, tport, snet, sport, command, invoke, 0, self.ads_state,
+                        self.device_state,
                     )  # fmt: skip
                 if command == _WRITE and size >= 12:
-                    group, offset, length = _IG_IO_LEN.unpack_from(packet, AMS_HEADER_SIZE)
+                    group, offset, length = unpack_index_head(packet, AMS_HEADER_SIZE)
                     if length == size - 12:
                         data = memoryview(packet)[AMS_HEADER_SIZE + 12 :]
                         code = self._write_group(conn, group, offset, data)
-                        return _WRITE_REPLY.pack(
-                            0, 36, snet, sport, tnet, tport, command, _RESPONSE, 4, 0, invoke, code
+                        return encode_result_reply_frame(
+                            tnet, tport, snet, sport, command, invoke, code
                         )
                 if command == _READ_WRITE and size >= 16:
-                    group, offset, rlen, wlen = _IG_IO_RLEN_WLEN.unpack_from(
-                        packet, AMS_HEADER_SIZE
-                    )
+                    group, offset, rlen, wlen = unpack_read_write_head(packet, AMS_HEADER_SIZE)
                     if wlen == size - 16:
                         data = memoryview(packet)[AMS_HEADER_SIZE + 16 :]
                         if group in _SUM_GROUPS:
                             code, value = self._sum(conn, group, offset, rlen, data)
                         else:
-                            code, value = self._read_write_group(conn, group, offset, rlen, data)
-                        return _data_reply(tnet, tport, snet, sport, command, invoke, code, value)
-                if command == _READ_DEVICE_INFO and size == 0:
-                    info = self._device_info
-                    n = len(info)
-                    return (
-                        _REPLY_HEAD.pack(
-                            0, 32 + n, snet, sport, tnet, tport, command, _RESPONSE, n, 0, invoke
+                            code, value = self._fit(
+                                *self._read_write_group(conn, group, offset, rlen, data)
+                            )
+                        return encode_data_reply_frame(
+                            tnet, tport, snet, sport, command, invoke, code, value
                         )
-                        + info
+                if command == _READ_DEVICE_INFO and size == 0:
+                    return encode_reply_frame(
+                        tnet, tport, snet, sport, command, invoke, self._device_info
                     )
             except Exception:
                 code = self._bug(conn, command)
@@ -359,6 +384,15 @@ class Dispatcher:
         command = header.command_id
         if command == AdsCommand.DEVICE_NOTIFICATION:
             return None
+        if self.net_id is not None and header.target_net_id.raw != self.net_id:
+            self.log(
+                logging.WARNING,
+                "target-netid",
+                "ads: request for NetId %s on %s: not this server's; answered 0x7",
+                header.target_net_id,
+                conn.peer,
+            )
+            return encode_response_frame(header, _EMPTY, _NO_ROUTE)
         if self.allowed_net_ids and header.source_net_id.raw not in self.allowed_net_ids:
             self.log(
                 logging.WARNING,
@@ -428,8 +462,8 @@ class Dispatcher:
 
     def _read(self, conn: ConnectionState, header: AmsHeader, data: ReadableBuffer) -> bytearray:
         request = decode_read_request(data)
-        code, value = self._read_group(
-            conn, request.index_group, request.index_offset, request.length
+        code, value = self._fit(
+            *self._read_group(conn, request.index_group, request.index_offset, request.length)
         )
         return encode_response_frame_with_data(header, code, value if code == _OK else _EMPTY)
 
@@ -448,8 +482,10 @@ class Dispatcher:
                 conn, group, request.index_offset, request.read_length, request.data
             )
         else:
-            code, value = self._read_write_group(
-                conn, group, request.index_offset, request.read_length, request.data
+            code, value = self._fit(
+                *self._read_write_group(
+                    conn, group, request.index_offset, request.read_length, request.data
+                )
             )
         return encode_response_frame_with_data(header, code, value if code == _OK else _EMPTY)
 
@@ -518,6 +554,26 @@ class Dispatcher:
         code = conn.notifications.delete(request.handle)
         return encode_response_frame(header, encode_delete_device_notification_response(code))
 
+    # ------------------------------------------------------------------ reply bounds
+    def _reply_code(self, size: int) -> int:
+        """ADS result for building a reply of ``size`` data bytes: 0, 0x705 or 0x707."""
+        if size > self.max_reply_bytes:
+            return _BAD_SIZE
+        if size > LARGE_REPLY_BYTES and self._reply_room is not None and not self._reply_room(size):
+            return _NOT_READY
+        return _OK
+
+    def _fit(self, code: int, value: ReadableBuffer) -> tuple[int, ReadableBuffer]:
+        """``(code, value)`` if the reply may be built, else the bound's error and no data.
+
+        ``value`` is still a view of the image (or a small copy) here, so nothing large has
+        been allocated yet."""
+        if code == _OK and len(value) > LARGE_REPLY_BYTES:
+            bound = self._reply_code(len(value))
+            if bound:
+                return bound, _EMPTY
+        return code, value
+
     # ------------------------------------------------------------------ index groups
     def _read_group(
         self, conn: ConnectionState, group: int, offset: int, length: int
@@ -575,6 +631,9 @@ class Dispatcher:
         total = 4 * count + sum(item.length for item in items)
         if read_length < total:
             return _BAD_SIZE, _EMPTY
+        bound = self._reply_code(total)  # before the reply is allocated
+        if bound:
+            return bound, _EMPTY
         out = bytearray(total)
         pos = 4 * count
         for i, (group, offset, length) in enumerate(items):
@@ -608,6 +667,9 @@ class Dispatcher:
         heads = bytearray(8 * count)
         blocks: list[ReadableBuffer] = []
         size = 8 * count
+        limit = min(read_length, self.max_reply_bytes)
+        if size > limit:
+            return _BAD_SIZE, _EMPTY
         for i, (group, offset, rlen, value) in enumerate(items):
             code, result = self._read_write_group(conn, group, offset, rlen, value)
             if code == _OK and len(result) > rlen:
@@ -618,8 +680,11 @@ class Dispatcher:
             if result:
                 blocks.append(result)
                 size += len(result)
-        if read_length < size:
-            return _BAD_SIZE, _EMPTY
+                if size > limit:  # the reply cannot be sent: stop executing entries
+                    return _BAD_SIZE, _EMPTY
+        bound = self._reply_code(size)  # before the blocks are joined
+        if bound:
+            return bound, _EMPTY
         blocks.insert(0, heads)
         return _OK, b"".join(blocks)
 
@@ -652,28 +717,3 @@ class Dispatcher:
         major, minor, build = DEVICE_VERSION
         state = _SYSTEM_STATE_EX.pack(AdsState.RUN, 0, 0, major, minor, build, 0, 0, 0, 0)
         return encode_response_frame_with_data(header, _OK, state[: request.length])
-
-
-def _data_reply(
-    tnet: bytes,
-    tport: int,
-    snet: bytes,
-    sport: int,
-    command: int,
-    invoke: int,
-    code: int,
-    value: ReadableBuffer,
-) -> bytes | bytearray:
-    """Whole Read/ReadWrite reply frame to the request's source (addresses swapped)."""
-    n = len(value) if code == _OK else 0
-    if n <= _SMALL_REPLY:
-        frame = _DATA_REPLY_HEAD.pack(
-            0, 40 + n, snet, sport, tnet, tport, command, _RESPONSE, 8 + n, 0, invoke, code, n
-        )
-        return frame + value if n else frame
-    out = bytearray(_DATA_REPLY_HEAD.size + n)
-    _DATA_REPLY_HEAD.pack_into(
-        out, 0, 0, 40 + n, snet, sport, tnet, tport, command, _RESPONSE, 8 + n, 0, invoke, code, n
-    )
-    out[_DATA_REPLY_HEAD.size :] = value
-    return out

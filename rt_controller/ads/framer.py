@@ -131,6 +131,15 @@ class AmsTcpFramer:
         """Received bytes not yet returned as frames."""
         return len(self._buffer) - self._pos
 
+    @property
+    def next_frame_size(self) -> int:
+        """Bytes (prefix included) of the frame at the head of the buffer, once its 6-byte
+        AMS/TCP header has arrived; 0 before. Lets the owner budget a large frame before it
+        has been received."""
+        if len(self._buffer) - self._pos < AMS_TCP_HEADER_SIZE:
+            return 0
+        return AMS_TCP_HEADER_SIZE + int(_AMS_TCP_HEADER.unpack_from(self._buffer, self._pos)[1])
+
     def feed(self, data: ReadableBuffer) -> None:
         """Append bytes received from the socket."""
         if self._pos:

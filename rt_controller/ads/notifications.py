@@ -11,6 +11,13 @@ FILETIME (UTC) stamp.
 The first sample of a new notification (the current value, as TwinCAT sends it) is held back
 by ``first_delay_ns``: AdsLib registers its callback only after it has processed the
 AddDeviceNotification reply, and drops samples for handles it does not know yet.
+
+What a connection may make the notifier spend is bounded by a :class:`NotificationBudget`:
+the size of one sample and of all its samples together (checked when a notification is
+added), and per second the bytes it is sent and the notifications examined for it (token
+buckets holding one second's worth). A connection out of budget is not looked at until its
+buckets have refilled; a connection whose output is full (``paused``) has its due samples
+counted as dropped without being sampled or encoded.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TypeAlias
 
 from rt_controller.ads.codec import (
@@ -30,11 +38,16 @@ from rt_controller.image import ProcessImage
 from shared.errors import ConfigError
 
 __all__ = [
+    "DEFAULT_BYTES_PER_S",
+    "DEFAULT_CHECKS_PER_S",
     "DEFAULT_FIRST_SAMPLE_DELAY_NS",
+    "DEFAULT_MAX_CLIENT_BYTES",
     "DEFAULT_MAX_NOTIFICATIONS",
+    "DEFAULT_MAX_SAMPLE_BYTES",
     "DEFAULT_MIN_CYCLE_NS",
     "ClientNotifications",
     "Notification",
+    "NotificationBudget",
     "Notifier",
     "Route",
 ]
@@ -52,7 +65,42 @@ Route: TypeAlias = tuple[bytes, int, bytes, int]
 Sink: TypeAlias = Callable[[bytes], bool]
 """Queues one whole frame on the connection; False if the connection cannot take it now."""
 
+#: Defaults of :class:`NotificationBudget`: one sample, all of a connection's samples (bytes),
+#: sample bytes sent and notifications examined per connection and second.
+DEFAULT_MAX_SAMPLE_BYTES = 64 << 10
+DEFAULT_MAX_CLIENT_BYTES = 256 << 10
+DEFAULT_BYTES_PER_S = 2 << 20
+DEFAULT_CHECKS_PER_S = 5_000
+
 _OK = int(AdsErrorCode.NO_ERROR)
+_NS_PER_S = 1_000_000_000
+
+
+@dataclass(frozen=True, slots=True)
+class NotificationBudget:
+    """What one connection's notifications may cost (per connection, checked before spending).
+
+    Parameters
+    ----------
+    max_sample_bytes : int
+        Largest sample (AddDeviceNotification length); longer answers 0x705.
+    max_total_bytes : int
+        Sum of the lengths of a connection's notifications; beyond answers 0x716.
+    bytes_per_s : int
+        Sample bytes sent per second.
+    checks_per_s : int
+        Notifications examined (sampled, compared or dropped) per second.
+    """
+
+    max_sample_bytes: int = DEFAULT_MAX_SAMPLE_BYTES
+    max_total_bytes: int = DEFAULT_MAX_CLIENT_BYTES
+    bytes_per_s: int = DEFAULT_BYTES_PER_S
+    checks_per_s: int = DEFAULT_CHECKS_PER_S
+
+    def __post_init__(self) -> None:
+        for name in ("max_sample_bytes", "max_total_bytes", "bytes_per_s", "checks_per_s"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"notification budget {name} must be >= 1")
 
 
 class Notification:
@@ -112,7 +160,21 @@ class ClientNotifications:
         Where frames go (set by the protocol once the transport exists).
     """
 
-    __slots__ = ("_notifier", "dropped", "limit", "notifications", "sink")
+    __slots__ = (
+        "_bytes_cap",
+        "_bytes_tokens",
+        "_check_tokens",
+        "_checks_cap",
+        "_notifier",
+        "_refilled_ns",
+        "dropped",
+        "held",
+        "limit",
+        "notifications",
+        "paused",
+        "sink",
+        "total_bytes",
+    )
 
     def __init__(self, notifier: Notifier, limit: int, sink: Sink | None = None) -> None:
         if limit < 0:
@@ -121,8 +183,21 @@ class ClientNotifications:
         self.limit = limit
         self.sink = sink
         self.notifications: dict[int, Notification] = {}
+        self.total_bytes = 0
+        """Sum of the lengths of the notifications (bounded by ``max_total_bytes``)."""
+        self.paused = False
+        """True while the connection's output is full: due samples are dropped unsampled."""
         self.dropped = 0
         """Samples not sent because the connection's write buffer was full."""
+        self.held = 0
+        """Polls skipped because the connection was out of its per-second budget."""
+        # Token buckets holding one second's worth, and at least one full poll.
+        budget = notifier.budget
+        self._bytes_cap = float(max(budget.bytes_per_s, budget.max_total_bytes))
+        self._checks_cap = float(max(budget.checks_per_s, limit))
+        self._bytes_tokens = self._bytes_cap
+        self._check_tokens = self._checks_cap
+        self._refilled_ns = notifier.clock()
 
     def __len__(self) -> int:
         return len(self.notifications)
@@ -143,11 +218,16 @@ class ClientNotifications:
         ``trans_mode`` 3 (cyclic) or 4 (on change), else 0x713; ``cycle_time_100ns`` as on
         the wire (0 = every notifier cycle).
         """
+        notifier = self._notifier
         if trans_mode not in (ADSTRANS_SERVERCYCLE, ADSTRANS_SERVERONCHA):
             return int(AdsErrorCode.TRANS_MODE_NOT_SUPPORTED), 0
-        if len(self.notifications) >= self.limit:
+        if length > notifier.budget.max_sample_bytes:
+            return int(AdsErrorCode.INVALID_SIZE), 0
+        if (
+            len(self.notifications) >= self.limit
+            or self.total_bytes + length > notifier.budget.max_total_bytes
+        ):
             return int(AdsErrorCode.NO_MORE_HANDLES), 0
-        notifier = self._notifier
         handle = notifier.next_handle()
         period = max(cycle_time_100ns * 100, notifier.min_cycle_ns)
         self.notifications[handle] = Notification(
@@ -161,20 +241,59 @@ class ClientNotifications:
             period,
             notifier.clock() + notifier.first_delay_ns,
         )
+        self.total_bytes += length
         notifier.attach(self)
         return _OK, handle
 
     def delete(self, handle: int) -> int:
         """Cancel ``handle``: ADS result (0x714 if it is not one of this connection's)."""
-        if self.notifications.pop(handle, None) is None:
+        n = self.notifications.pop(handle, None)
+        if n is None:
             return int(AdsErrorCode.NOTIFICATION_HANDLE_INVALID)
+        self.total_bytes -= n.length
         return _OK
 
     def close(self) -> None:
         """Drop every notification and leave the notifier (the connection is gone)."""
         self.notifications.clear()
+        self.total_bytes = 0
         self.sink = None
         self._notifier.detach(self)
+
+    def pause(self) -> None:
+        """The connection's output is full: drop due samples without sampling them."""
+        self.paused = True
+
+    def resume(self) -> None:
+        """The output drained: send on-change values again (the client missed changes)."""
+        self.paused = False
+        for n in self.notifications.values():
+            n.last = None
+        if self.notifications:
+            self._notifier.attach(self)
+
+    def budget_wait(self, now_ns: int) -> int:
+        """Refill the buckets; 0 if a poll is affordable now, else when it will be (ns)."""
+        budget = self._notifier.budget
+        elapsed_s = max(now_ns - self._refilled_ns, 0) / _NS_PER_S
+        self._refilled_ns = now_ns
+        self._check_tokens = min(
+            self._checks_cap, self._check_tokens + elapsed_s * budget.checks_per_s
+        )
+        self._bytes_tokens = min(
+            self._bytes_cap, self._bytes_tokens + elapsed_s * budget.bytes_per_s
+        )
+        checks_short = len(self.notifications) - self._check_tokens
+        bytes_short = -self._bytes_tokens
+        if checks_short <= 0 and bytes_short <= 0:
+            return 0
+        wait_s = max(checks_short / budget.checks_per_s, bytes_short / budget.bytes_per_s)
+        return now_ns + max(int(wait_s * _NS_PER_S), 1)
+
+    def charge(self, checks: int, sent_bytes: int) -> None:
+        """Take one poll's cost from the buckets (they may go negative by one poll)."""
+        self._check_tokens -= checks
+        self._bytes_tokens -= sent_bytes
 
 
 class Notifier:
@@ -194,6 +313,8 @@ class Notifier:
         UTC ns since the Unix epoch for the FILETIME stamps (``time.time_ns``).
     on_error : callable or None
         Told about an exception while sampling (the task keeps running).
+    budget : NotificationBudget
+        Per-connection bounds (sizes, bytes and checks per second).
     """
 
     def __init__(
@@ -205,6 +326,7 @@ class Notifier:
         clock: Callable[[], int] = time.monotonic_ns,
         wall_clock_ns: Callable[[], int] = time.time_ns,
         on_error: Callable[[BaseException], None] | None = None,
+        budget: NotificationBudget | None = None,
     ) -> None:
         if min_cycle_ns <= 0:
             raise ConfigError(f"notifier min cycle must be > 0 ns, got {min_cycle_ns}")
@@ -217,6 +339,7 @@ class Notifier:
         self.clock = clock
         self._wall_clock_ns = wall_clock_ns
         self._on_error = on_error
+        self.budget = budget if budget is not None else NotificationBudget()
         self._clients: dict[int, ClientNotifications] = {}
         self._next_handle = 1
         self._waiter: asyncio.Future[None] | None = None
@@ -279,9 +402,14 @@ class Notifier:
 
     def _poll_client(self, client: ClientNotifications, now_ns: int, horizon: int) -> int:
         notifications = client.notifications
-        sink = client.sink
+        wait = client.budget_wait(now_ns)
+        if wait:
+            client.held += 1
+            return wait
+        sink = None if client.paused else client.sink
         batches: dict[Route, list[tuple[int, bytes]]] | None = None
         next_due = -1
+        sent_bytes = 0
         for n in notifications.values():
             due = n.next_due_ns
             if due <= horizon:
@@ -295,8 +423,13 @@ class Notifier:
                         if batches is None:
                             batches = {}
                         batches.setdefault(n.route, []).append((n.handle, data))
+                        sent_bytes += n.length
+                elif client.sink is not None:  # output full: nothing sampled or encoded
+                    client.dropped += 1
+                    n.last = None
             if next_due < 0 or due < next_due:
                 next_due = due
+        client.charge(len(notifications), sent_bytes)
         if batches and sink is not None:
             if not self._filetime:
                 self._filetime = filetime_from_unix_ns(self._wall_clock_ns())

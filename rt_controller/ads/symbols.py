@@ -67,6 +67,8 @@ from shared.errors import ConfigError
 
 __all__ = [
     "DEFAULT_MAX_HANDLES",
+    "DEFAULT_MAX_NAME_BYTES",
+    "DEFAULT_PATH_CACHE_ENTRIES",
     "NATURAL_SIZE",
     "SYMBOL_VERSION",
     "UPLOAD_INFO_ENCODING_CP1252",
@@ -85,8 +87,12 @@ SYMBOL_VERSION = 1
 UPLOAD_INFO_ENCODING_CP1252 = 1252
 #: Default for the per-connection symbol handle limit.
 DEFAULT_MAX_HANDLES = 10_000
-#: Array-element paths (``aCommands[17].nCycle``) cached per table; beyond, resolved each time.
-_PATH_CACHE_SIZE = 4096
+#: Default for the number of array-element paths (``aCommands[17].nCycle``) cached per table;
+#: the oldest entry makes room for a new one. Names that resolve to nothing are not cached.
+DEFAULT_PATH_CACHE_ENTRIES = 4096
+#: Default for the longest symbol or type name accepted (bytes before the NUL); TwinCAT's
+#: longest paths of this contract are under 60 bytes.
+DEFAULT_MAX_NAME_BYTES = 255
 
 _E = AdsErrorCode
 _OK = int(_E.NO_ERROR)
@@ -235,6 +241,10 @@ class SymbolTable:
         Struct types to serve in the data-type table.
     image_size : int
         Bytes of PLC memory (index group 0x4040 covers ``0 .. image_size - 1``).
+    max_name_bytes : int
+        Longest name looked up (bytes before the NUL); :meth:`name_too_long` tells the caller.
+    path_cache_entries : int
+        Resolved array-element paths kept; the oldest makes room for a new one.
     """
 
     def __init__(
@@ -242,7 +252,17 @@ class SymbolTable:
         symbols: Iterable[Symbol] = SYMBOLS,
         struct_types: Iterable[StructType] = STRUCT_TYPES,
         image_size: int = IMAGE_SIZE,
+        *,
+        max_name_bytes: int = DEFAULT_MAX_NAME_BYTES,
+        path_cache_entries: int = DEFAULT_PATH_CACHE_ENTRIES,
     ) -> None:
+        if max_name_bytes < 1 or path_cache_entries < 0:
+            raise ConfigError(
+                f"max_name_bytes must be >= 1 and path_cache_entries >= 0, got "
+                f"{max_name_bytes}, {path_cache_entries}"
+            )
+        self.max_name_bytes = max_name_bytes
+        self.path_cache_entries = path_cache_entries
         self.symbols: tuple[Symbol, ...] = tuple(symbols)
         self.image_size = image_size
         for s in self.symbols:
@@ -253,7 +273,7 @@ class SymbolTable:
             key=lambda kv: -len(kv[0]),
         )
         self._by_key: dict[bytes, SymbolInfo] = {}
-        self._element_cache: dict[bytes, SymbolInfo | None] = {}
+        self._element_cache: dict[bytes, SymbolInfo] = {}
         for s in self.symbols:
             self._add_tree(s.name, s.type, s.count, s.offset, s.access, s.comment)
         # Controller-owned byte ranges, sorted, for the write check.
@@ -304,27 +324,50 @@ class SymbolTable:
             for m, off in zip(type_.members, type_.offsets, strict=True):
                 self._add_tree(f"{name}.{m.name}", m.type, m.count, offset + off, access, m.comment)
 
+    def name_too_long(self, raw: ReadableBuffer) -> bool:
+        """True if the name in request bytes ``raw`` (up to its NUL) exceeds ``max_name_bytes``."""
+        limit = self.max_name_bytes
+        if len(raw) <= limit:
+            return False
+        with memoryview(raw) as view:
+            return bytes(view[: limit + 1]).find(0) < 0
+
     def lookup(self, name: str | ReadableBuffer) -> SymbolInfo | None:
         """The symbol, member or element called ``name``, or None.
 
         ``name`` may be text or the raw request bytes: it is cut at the first NUL, stripped
-        and matched case-insensitively, as TwinCAT matches names.
+        and matched case-insensitively, as TwinCAT matches names. A name longer than
+        ``max_name_bytes`` is not looked up (None).
         """
         if isinstance(name, str):
             key = name.split("\x00", 1)[0].strip().lower().encode("cp1252", "replace")
         else:
-            key = _normalise(name)
+            if self.name_too_long(name):
+                return None
+            with memoryview(name) as view:  # the NUL is within the first max_name_bytes + 1
+                key = _normalise(view[: self.max_name_bytes + 1])
+        if len(key) > self.max_name_bytes:
+            return None
         info = self._by_key.get(key)
         if info is not None:
             return info
         if b"[" not in key:
             return None
-        if key in self._element_cache:
-            return self._element_cache[key]
-        resolved = self._resolve(key)
-        if len(self._element_cache) < _PATH_CACHE_SIZE:
-            self._element_cache[key] = resolved
-        return resolved
+        cache = self._element_cache
+        info = cache.get(key)
+        if info is not None:
+            return info
+        info = self._resolve(key)
+        if info is not None and self.path_cache_entries:
+            if len(cache) >= self.path_cache_entries:
+                del cache[next(iter(cache))]  # the oldest: dicts keep insertion order
+            cache[key] = info
+        return info
+
+    @property
+    def cached_paths(self) -> int:
+        """Array-element paths in the cache (at most ``path_cache_entries``)."""
+        return len(self._element_cache)
 
     def _resolve(self, key: bytes) -> SymbolInfo | None:
         try:
@@ -386,7 +429,10 @@ class SymbolTable:
         Elementary types (LREAL, UDINT, ...) are not served: clients fall back to built-ins
         on 0x710, as TwinCAT 2 targets make them.
         """
-        return self._data_types.get(_normalise(name))
+        if self.name_too_long(name):
+            return None
+        with memoryview(name) as view:
+            return self._data_types.get(_normalise(view[: self.max_name_bytes + 1]))
 
     # ------------------------------------------------------------------ memory checks
     def check_range(self, offset: int, length: int) -> int:
@@ -645,6 +691,8 @@ class PlcMemory:
     ) -> tuple[int, ReadableBuffer]:
         """ADS ReadWrite: the by-name services, else write ``data`` (if any) then read."""
         table = self.table
+        if group in _NAME_GROUPS and table.name_too_long(data):
+            return _BAD_SIZE, _EMPTY
         if group == ADSIGRP_SYM_HNDBYNAME:
             info = table.lookup(data)
             if info is None:

@@ -1,9 +1,10 @@
-"""Helpers of the ADS server tests: a free TCP port, the server as a separate OS process, and
-encoded request packets built with the codec.
+"""Helpers of the ADS server tests: a free TCP port, the server as a separate OS process or
+served in-process (``running``), and encoded request packets built with the codec.
 """
 
 from __future__ import annotations
 
+import asyncio
 import os
 import socket
 import struct
@@ -11,12 +12,16 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from rt_controller.ads import codec
 from rt_controller.ads.codec import AmsHeader, AmsNetId
 from rt_controller.ads.constants import PORT_TC3PLC1, STATE_FLAGS_REQUEST
+from rt_controller.ads.server import AdsServerConfig, serve
+from rt_controller.image import ProcessImage
 
 ROOT = Path(__file__).resolve().parents[2]
 READY = "ads server listening on "
@@ -161,3 +166,42 @@ def notification_req(
     group: int, offset: int, length: int, mode: int, cycle_100ns: int = 0
 ) -> bytes:
     return struct.pack("<IIIIII", group, offset, length, mode, 0, cycle_100ns) + bytes(16)
+
+
+@asynccontextmanager
+async def running(config: AdsServerConfig, image: ProcessImage) -> AsyncIterator[None]:
+    """``serve()`` in this event loop until the block ends; it accepts connections on entry."""
+    stop = asyncio.Event()
+    task = asyncio.create_task(serve(config, image, stop))
+    for _ in range(200):
+        try:
+            _, w = await asyncio.open_connection(config.bind_host, config.tcp_port)
+        except OSError:
+            await asyncio.sleep(0.01)
+            continue
+        w.close()
+        break
+    try:
+        yield
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 5)
+
+
+async def request(
+    reader: asyncio.StreamReader, writer: asyncio.StreamWriter, raw: bytes
+) -> tuple[AmsHeader, bytes]:
+    """Send one frame, read one reply frame: (AMS header, ADS data)."""
+    writer.write(raw)
+    head = await asyncio.wait_for(reader.readexactly(6), 5)
+    length = codec.decode_ams_tcp_header(head).length
+    header, data = codec.decode_ams_packet(await reader.readexactly(length))
+    return header, bytes(data)
+
+
+async def closed_by_server(reader: asyncio.StreamReader, timeout_s: float = 5.0) -> bool:
+    """True once the server has closed (or reset) the connection, within ``timeout_s``."""
+    try:
+        return await asyncio.wait_for(reader.read(1), timeout_s) == b""
+    except ConnectionResetError:
+        return True

@@ -65,10 +65,14 @@ class FakeTransport(asyncio.Transport):
     def set_write_buffer_limits(self, high: int | None = None, low: int | None = None) -> None:
         self.limits = (high or 0, low or 0)
 
+    def get_write_buffer_size(self) -> int:
+        return 0  # everything written is taken at once
+
 
 class Hooks:
     max_frame_bytes = 4096
     write_buffer_high_bytes = 1 << 16
+    max_frames_per_turn = 64
     net_id = AmsNetId.from_str("10.0.0.9.1.1")
 
     def __init__(self, admit: bool = True) -> None:
@@ -88,6 +92,9 @@ class Hooks:
             return requested
         self.port += 1
         return self.port - 1
+
+    def buffer_room(self, size: int) -> bool:
+        return True
 
 
 @pytest.fixture(scope="module")

@@ -6,17 +6,15 @@ from __future__ import annotations
 import asyncio
 import logging
 import struct
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
-from contextlib import asynccontextmanager
+from collections.abc import Awaitable, Callable, Iterator
 from typing import Any
 
 import pytest
-from ads_server_helpers import frame, free_port, read_req
+from ads_server_helpers import closed_by_server, frame, free_port, read_req, request, running
 
-from rt_controller.ads import codec
-from rt_controller.ads.codec import AmsHeader, AmsNetId
+from rt_controller.ads.codec import AmsNetId
 from rt_controller.ads.constants import AdsCommand, AdsErrorCode
-from rt_controller.ads.server import AdsServerConfig, serve
+from rt_controller.ads.server import AdsServerConfig
 from rt_controller.image import SERVER_HEARTBEAT_OFFSET, ProcessImage
 from shared.ads_contract import INDEX_GROUP_PLC_MEMORY
 from shared.errors import ConfigError
@@ -60,42 +58,6 @@ def test_config_defaults() -> None:
 def test_config_is_validated(kwargs: dict[str, Any]) -> None:
     with pytest.raises(ConfigError):
         AdsServerConfig(**kwargs)
-
-
-@asynccontextmanager
-async def running(config: AdsServerConfig, image: ProcessImage) -> AsyncIterator[None]:
-    stop = asyncio.Event()
-    task = asyncio.create_task(serve(config, image, stop))
-    for _ in range(200):
-        try:
-            _, w = await asyncio.open_connection(config.bind_host, config.tcp_port)
-        except OSError:
-            await asyncio.sleep(0.01)
-            continue
-        w.close()
-        break
-    try:
-        yield
-    finally:
-        stop.set()
-        await asyncio.wait_for(task, 5)
-
-
-async def request(
-    reader: asyncio.StreamReader, writer: asyncio.StreamWriter, raw: bytes
-) -> tuple[AmsHeader, bytes]:
-    writer.write(raw)
-    head = await asyncio.wait_for(reader.readexactly(6), 5)
-    length = codec.decode_ams_tcp_header(head).length
-    header, data = codec.decode_ams_packet(await reader.readexactly(length))
-    return header, bytes(data)
-
-
-async def closed_by_server(reader: asyncio.StreamReader) -> bool:
-    try:
-        return await asyncio.wait_for(reader.read(1), 5) == b""
-    except ConnectionResetError:
-        return True
 
 
 def run(coro: Callable[[], Awaitable[None]]) -> None:
