@@ -14,6 +14,7 @@ import logging
 import signal
 import sys
 from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
 from types import FrameType
 
 from rt_controller.settings import build_settings
@@ -26,8 +27,8 @@ def _parser() -> argparse.ArgumentParser:
         prog="rt-controller",
         description="ADS target running the 2 ms contour-error loop on a simulated plant",
     )
-    p.add_argument("--machine", help="machine file (TOML), env RT_MACHINE_FILE")
-    p.add_argument("--plant", help="plant file (TOML), env RT_PLANT_FILE")
+    p.add_argument("--machine", help="machine file (TOML) or shipped name, env RT_MACHINE_FILE")
+    p.add_argument("--plant", help="plant file (TOML) or shipped name, env RT_PLANT_FILE")
     p.add_argument("--bind", help="IP address of the ADS server (127.0.0.1)")
     p.add_argument("--port", type=int, help="ADS TCP port (48898)")
     p.add_argument("--net-id", help="AMS NetId (default: the bind address + .1.1)")
@@ -36,7 +37,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--sched-priority", type=int, help="SCHED_FIFO priority, 0 = off (80)")
     p.add_argument("--watchdog-s", type=float, help="default client watchdog, s (1.0)")
     p.add_argument("--log-level", help="logging level (INFO)")
+    p.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     return p
+
+
+def _version() -> str:
+    try:
+        return version("contour-twin")
+    except PackageNotFoundError:  # pragma: no cover - a checkout without install
+        return "unknown"
 
 
 def _stop_before_start(signum: int, frame: FrameType | None) -> None:

@@ -12,13 +12,14 @@ import os
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, ValidationInfo, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from rt_controller.ads.admission import check_exposure
 from shared.errors import ConfigError
 from shared.machine import Machine
 from shared.machine_file import load_machine, load_plant
+from shared.resources import shipped_file
 
 PositiveSeconds = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 
@@ -29,7 +30,8 @@ class RtSettings(BaseSettings):
     Attributes
     ----------
     machine_file, plant_file : Path
-        The twin's machine file and the simulated plant's file (``--machine``, ``--plant``).
+        The twin's machine file and the simulated plant's file (``--machine``, ``--plant``), or
+        the names of shipped ones (``well_damped_ac_head``, ``mismatch``).
     cycle_time_s : float
         The loop period, s; taken from the machine file by :func:`build_settings`.
     bind_host : str
@@ -136,6 +138,16 @@ class RtSettings(BaseSettings):
     stats_file: Path | None = None
     stats_cycles: Annotated[int, Field(ge=1)] = 400_000
     log_level: str = "INFO"
+
+    @field_validator("machine_file", "plant_file")
+    @classmethod
+    def _shipped(cls, value: Path, info: ValidationInfo) -> Path:
+        """A file, or the name of a shipped machine or plant (``well_damped_ac_head``)."""
+        kind = "machines" if info.field_name == "machine_file" else "plants"
+        try:
+            return shipped_file(kind, value)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
 
     @field_validator("bind_host")
     @classmethod
