@@ -71,7 +71,13 @@ def gvl_source() -> str:
     return "\n".join(lines)
 
 
-ENUMS: tuple[type[IntEnum] | type[IntFlag], ...] = (TwinState, ControlCommand, CommandFlag, StatusFlag, LoopError)
+ENUMS: tuple[type[IntEnum] | type[IntFlag], ...] = (
+    TwinState,
+    ControlCommand,
+    CommandFlag,
+    StatusFlag,
+    LoopError,
+)
 """The contract's enumerations and flag sets, as UDINT constants ``<Enum>_<MEMBER>``."""
 
 
