@@ -142,6 +142,9 @@ class CommandLimiter:
         "_a1",
         "_a2",
         "_a3",
+        "_check_a",
+        "_check_j",
+        "_check_v",
         "_d1",
         "_d2",
         "_dd",
@@ -168,12 +171,19 @@ class CommandLimiter:
         if not (math.isfinite(pole_rad_s) and pole_rad_s > 0.0):
             raise FeedbackError(f"pole_rad_s: expected a finite value > 0, got {pole_rad_s!r}")
         t = dt_s
-        slack = 1.0 + USAGE_SLACK
+        # Half the slack the usage check allows: a stream held at this bound stays inside the
+        # check's threshold after the rounding of the differences (seen: 1 + 1.0000001e-6).
+        slack = 1.0 + 0.5 * USAGE_SLACK
         self._dt = t
         # Limits as bounds on the backward differences (per-cycle units, no division).
         self._v = [v * t * slack for v in limits.velocity]
         self._a = [a * t * t * slack for a in limits.acceleration]
         self._j = [j * t * t * t * slack for j in limits.jerk]
+        # The check of what was applied uses the usage check's own threshold.
+        check = 1.0 + USAGE_SLACK
+        self._check_v = [v * t * check for v in limits.velocity]
+        self._check_a = [a * t * t * check for a in limits.acceleration]
+        self._check_j = [j * t * t * t * check for j in limits.jerk]
         p = pole_rad_s
         # Gains per cycle: the chain works on differences (d1 = T δv, d2 = T² δa, d3 = T³ j).
         self._k1 = p / 3.0 * t
@@ -220,7 +230,9 @@ class CommandLimiter:
         self._a3[q] = a2
         self._a2[q] = a1
         self._a1[q] = u
-        return abs(d1) > self._v[q] or abs(d2) > self._a[q] or abs(d3) > self._j[q]
+        return (
+            abs(d1) > self._check_v[q] or abs(d2) > self._check_a[q] or abs(d3) > self._check_j[q]
+        )
 
     def pass_through(self, u_r: Sequence[float], out: MutableSequence[float]) -> None:
         """No correction (feedback off): ``out = u_r`` exactly; the history is kept."""
