@@ -7,9 +7,11 @@ acceleration limits with TOPP-RA (toppra): programmed feed and chord-error speed
 path speed, per-axis velocity and acceleration of X, Y, Z, A, C, tool-tip acceleration (each
 Cartesian component, a relaxation of the norm the interpolator bounds). No jerk limit, no planning
 margin: the bound is below any feasible schedule. Throughput is measured on a 100 s helix with a
-swaying tool (the target: >= 1,000,000 cycles of compute per second, i.e. <= 0.05 s for 100 s).
+swaying tool (the target: >= 2,000,000 cycles of compute per CPU second, i.e. <= 25 ms for 100 s).
+``--random N`` adds N seeded random dual-NURBS paths near the rotary singularity (ratio median,
+p90 and max; a path without a schedule is printed with the error that says why).
 
-    .venv/bin/python bench/interpolation.py [--repeats 5]
+    .venv/bin/python bench/interpolation.py [--repeats 5] [--random 100]
 
 Prints a table; the last line is JSON with ``cycles_per_s`` (the 100 s path, median wall time),
 ``cycles_per_cpu_s`` (the same per second of process CPU time, less sensitive to other load on a
@@ -91,6 +93,8 @@ def time_optimal_bound_s(
         opts.grid_step_m,
         opts.singularity_cone_rad,
         opts.orientation_tolerance_rad,
+        opts.grid_refine_max,
+        opts.max_grid_points,
     )
     n = int(np.ceil(table.length_m / BOUND_STEP_M))
     s = np.linspace(0.0, table.length_m, n + 1)
@@ -267,9 +271,13 @@ def main(argv: list[str] | None = None) -> int:
         print("  ".join(str(r[k]).rjust(w) for k, w in zip(keys, widths, strict=True)))
     print(
         f"throughput on the 100 s path: {long_rate:,.0f} cycles per s of wall time "
-        f"({long_cpu_rate:,.0f} per s of process CPU time; target 1,000,000)"
+        f"({long_cpu_rate:,.0f} per s of process CPU time; target 2,000,000)"
     )
     print("ratio = interpolated time / TOPP-RA velocity+acceleration bound (target <= 1.10)")
+    print(
+        "random-path targets: ratio median <= 1.10, max <= 1.25; every path scheduled and "
+        "within every limit"
+    )
     report: dict[str, object] = {
         "cycles_per_s": round(long_rate),
         "cycles_per_cpu_s": round(long_cpu_rate),

@@ -1,8 +1,9 @@
 """NURBS direct interpolation at the machine's cycle time: ``interpolate`` and its result types.
 
-Pipeline (docs/interpolation.md): arc-length table -> path grid with axis derivatives dq/ds ->
-limit curve -> erosion, acceleration scans, time sampling, moving-average jerk filter -> repair
-rounds until every limit holds -> per-cycle pose and axis commands.
+Pipeline (docs/interpolation.md): arc-length table -> path grid with axis derivatives dq/ds
+(refined near the rotary singularity, C moved into its travel) -> limit curve -> acceleration
+scans, time sampling, moving-average jerk filter -> local repair rounds until every limit holds
+-> per-cycle pose and axis commands.
 """
 
 from __future__ import annotations
@@ -13,13 +14,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 from shared.axes import AXIS_NAMES, LINEAR_AXES, N_AXES
 from shared.command_limits import rest_differences
 from shared.machine import Machine
 from shared.units import DEG_PER_RAD, MM_PER_M, UM_PER_M
 from twin_server.interpolation.arclength import ArcLengthTable
+from twin_server.interpolation.kernels import within_limits
 from twin_server.interpolation.limits import (
     DEFAULT_SLACK,
     LimitReport,
@@ -338,32 +339,23 @@ class _Planner:
             )
         self.repair_x = np.ones_like(self.x_base)
         self.repair_a = np.ones_like(self.x_base)
-        # Erosion reach beyond v T / 2: grid rounding. (A cap extended by v T / 2 on both sides
-        # holds under the average: while the filtered position is at the cap, the whole window
-        # lies in the flat part, see docs/interpolation.md.)
-        self.slack_m = 2.0 * grid.h
-        # Speeds within half a filter length differ by at most a_t T / 2, so positions in one
-        # window spread by up to a_t T² / 8 more; a_t is taken as its maximum within the widest
-        # reach.
-        self.reach_all = math.ceil(
-            (math.sqrt(float(self.x_base.max())) * self.window_s + self.slack_m) / grid.h
+        # Grid points a repair of the filtered speed covers around a cap: the filter's reach at
+        # the cap's own speed (v T / 2) plus grid rounding, so a slow spot is lowered only over
+        # the path one filter window spans there.
+        self.speed_reach = (
+            np.ceil(np.sqrt(self.x_base) * (0.5 * self.window_s) / grid.h).astype(np.int64) + 2
         )
 
     def plan(self) -> Array:
-        """Arc length ``(n,)`` m of every cycle under the current (repaired) limit curve."""
+        """Arc length ``(n,)`` m of every cycle under the current (repaired) limit curve.
+
+        No erosion before the scans: where the moving average lifts the speed over a local
+        minimum of the limit curve, :meth:`speed_violations` finds it and :meth:`lower` takes
+        the cap down over the filter's reach at that spot only (docs/interpolation.md).
+        """
         g = self.grid
-        x_used = self.x_base * self.repair_x
-        a_t = tangential_bound(g, self.limits, x_used, self.window_s) * self.repair_a
-        v_cap = np.sqrt(x_used)
-        # Eroding by the filter's reach makes the moving average stay under each cap.
-        reach = np.ceil((v_cap * (0.5 * self.window_s) + self.slack_m) / g.h).astype(np.int64)
-        x_inner = x_used.copy()
-        x_inner[0] = x_inner[-1] = np.inf  # the rest at the ends is a boundary condition
-        x_cap = erode(x_inner, reach)
-        a_near = maximum_filter1d(a_t, 2 * self.reach_all + 1, mode="nearest")
-        spread = a_near * (0.125 * self.window_s**2)
-        reach_a = np.ceil((v_cap * (0.5 * self.window_s) + spread + self.slack_m) / g.h)
-        a_cap = erode(a_t, reach_a.astype(np.int64))
+        x_cap = self.x_base * self.repair_x
+        a_cap = tangential_bound(g, self.limits, x_cap, self.window_s) * self.repair_a
         x = acceleration_scans(x_cap, a_cap, g.h)
         s_k = sample_in_time(g.s, x, self.dt_s, self.options.max_cycles)
         return jerk_filter(s_k, self.m)
@@ -378,14 +370,24 @@ class _Planner:
         idx = np.rint(mid[bad] / self.grid.h).astype(np.int64)
         return idx, ratio[bad]
 
-    def lower(self, idx: IntArray, ratio: Array, spread: int, *, tangential: bool) -> None:
-        """Lower the limit curve (and optionally the tangential bound) around grid ``idx``."""
+    def lower(
+        self, idx: IntArray, ratio: Array, spread: IntArray | None, *, tangential: bool
+    ) -> None:
+        """Lower the limit curve (and optionally the tangential bound) around grid ``idx``,
+        over ``spread`` grid points on each side of each (none when ``None``)."""
         factor = _REPAIR_SHRINK / ratio**2
         n = self.repair_x.size
-        target = np.ones(n)
-        np.minimum.at(target, np.clip(idx, 0, n - 1), factor)
-        if spread > 0:
-            target = minimum_filter1d(target, 2 * spread + 1, mode="nearest")
+        at = np.clip(idx, 0, n - 1)
+        if spread is None:
+            target = np.ones(n)
+            np.minimum.at(target, at, factor)
+        else:
+            # The widest spread of the breaches at a point, then each caps its neighbourhood.
+            lowest = np.ones(n)
+            np.minimum.at(lowest, at, factor)
+            width = np.zeros(n, dtype=np.int64)
+            np.maximum.at(width, at, spread)
+            target = erode(lowest, width)
         self.repair_x *= target
         if tangential:
             self.repair_a *= target
@@ -433,6 +435,25 @@ def _violations(
     their cube root (a local time scaling by λ scales them by λ, λ², λ³). The common case, no
     violation, costs one column-wise maximum per difference.
     """
+    # The common case in one compiled pass over the samples; the details only on a breach.
+    if within_limits(
+        axes,
+        tip,
+        lim.velocity[1:] * dt_s,
+        lim.acceleration[1:] * dt_s**2,
+        lim.jerk[1:] * dt_s**3,
+        float(lim.acceleration[0]) * dt_s**2,
+        float(lim.jerk[0]) * dt_s**3,
+    ):
+        return np.empty(0, dtype=np.int64), np.empty(0), None
+    return _violation_details(axes, tip, dt_s, lim)
+
+
+def _violation_details(
+    axes: Array, tip: Array, dt_s: float, lim: ChannelLimits
+) -> tuple[IntArray, Array, _Breach | None]:
+    """:func:`_violations` in numpy, every breach with its factor (the definition the compiled
+    check agrees with)."""
     # Raw differences of the rest-padded samples against limits times dt^k (no divisions).
     dv, da, dj = rest_differences(axes, 1.0)
     _, ta, tj = rest_differences(tip, 1.0)
@@ -565,9 +586,10 @@ def interpolate(
         opts.grid_step_m,
         opts.singularity_cone_rad,
         opts.orientation_tolerance_rad,
+        opts.grid_refine_max,
+        opts.max_grid_points,
     )
     planner = _Planner(grid, lim, opts, dt, tip_acc, tip_jerk)
-    spread = max(1, math.ceil(float(np.sqrt(planner.x_base.max())) * planner.window_s / grid.h))
     speed_tol = 0.5 * opts.limit_margin + 1e-4
 
     rounds = 0
@@ -575,7 +597,8 @@ def interpolate(
         s_cycles = planner.plan()
         idx, ratio = planner.speed_violations(s_cycles, speed_tol)
         if idx.size:
-            planner.lower(idx, ratio, 0, tangential=False)
+            at = np.clip(idx, 0, grid.s.size - 1)
+            planner.lower(idx, ratio, planner.speed_reach[at], tangential=False)
             breach = None
             where_cycle = int(np.clip(idx[np.argmax(ratio)], 0, grid.s.size - 1))
         else:
@@ -588,7 +611,14 @@ def interpolate(
             where_cycle = breach.cycle if breach is not None else int(cyc[0])
             # Aim for the middle of the margin: (1 - margin / 2) of each limit.
             cyc_idx = np.rint(s_cycles[cyc] / grid.h).astype(np.int64)
-            planner.lower(cyc_idx, r / (1.0 - 0.5 * opts.limit_margin), spread, tangential=True)
+            # Over the path one filter length either side of the cycle covers (local speed).
+            last = s_cycles.size - 1
+            reach_m = (
+                s_cycles[np.minimum(cyc + planner.m, last)]
+                - s_cycles[np.maximum(cyc - planner.m, 0)]
+            )
+            widths = np.ceil(reach_m / grid.h).astype(np.int64) + 2
+            planner.lower(cyc_idx, r / (1.0 - 0.5 * opts.limit_margin), widths, tangential=True)
         rounds += 1
         if rounds > opts.max_repair_iterations:
             # where_cycle is a grid index for a speed breach, a cycle index otherwise.
@@ -609,13 +639,13 @@ def interpolate(
     feed_real[:-1] = np.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2]) / dt
     sched = np.zeros(s_cycles.size)
     sched[:-1] = np.diff(s_cycles) / dt
-    commanded = grid.rotary.commanded_orientation(axes)
     programmed = np.ascontiguousarray(ori)
-    deviation = (
-        deviation_rad(programmed, commanded) if grid.rotary.regions else np.zeros(s_cycles.size)
-    )
-    if not grid.rotary.regions:
+    if grid.rotary.regions:
+        commanded = grid.rotary.commanded_orientation(axes)
+        deviation = deviation_rad(programmed, commanded)
+    else:  # outside the cones the axes give the programmed orientation
         commanded = programmed
+        deviation = np.zeros(s_cycles.size)
     return Interpolation(
         dt_s=dt,
         s=s_cycles,

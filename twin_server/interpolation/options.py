@@ -65,6 +65,13 @@ class InterpolationOptions:
         Largest arc-length step of the arc-length table s(u) (Simpson quadrature per interval,
         quintic Hermite inverse); every knot span gets at least 4 intervals, and intervals are
         halved until the table is consistent to 1e-6 (see docs/interpolation.md). Default 2e-3.
+    grid_refine_max : int
+        Where A or C turn by more than 0.02 rad per grid step (near the rotary singularity) the
+        grid is sampled again up to this many times finer, so that the planned speed follows a
+        fast rotary turn closely. 1 turns this off. Default 16.
+    max_grid_points : int
+        Bound on the points of that finer grid (memory and time per interpolation); the
+        refinement factor is lowered to stay within it. Default 2,000,000.
     max_repair_iterations : int
         How often the planner may lower the limit curve where a planned profile broke a limit
         before it gives up with :class:`InterpolationError`. Default 12.
@@ -88,6 +95,8 @@ class InterpolationOptions:
     limit_margin: float = 0.02
     grid_step_m: float = 2e-4
     table_step_m: float = 2e-3
+    grid_refine_max: int = 16
+    max_grid_points: int = 2_000_000
     max_repair_iterations: int = 12
     singularity_cone_rad: float = 0.035
     orientation_tolerance_rad: float = 0.002
@@ -121,7 +130,7 @@ class InterpolationOptions:
                 "orientation_tolerance_rad: expected a value below singularity_cone_rad "
                 f"({self.singularity_cone_rad!r}), got {self.orientation_tolerance_rad!r}"
             )
-        for name in ("max_repair_iterations", "max_cycles"):
+        for name in ("max_repair_iterations", "max_cycles", "grid_refine_max", "max_grid_points"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InterpolationError(f"{name}: expected an integer >= 1, got {value!r}")

@@ -1,9 +1,10 @@
 """Feed scheduling on an arc-length grid: limit curve, acceleration scans, jerk filter, repair.
 
-Everything here is vectorised over the grid or the cycles; the only Python loops run over a
-handful of erosion widths and over repair rounds. Notation: ``s`` arc length of the tool tip
-(m), ``x = v²`` squared path speed (m²/s²), channel 0 is the tool tip, channels 1..5 the axes
-X, Y, Z, A, C (see docs/interpolation.md for the derivation of each bound).
+Everything here is vectorised over the grid or the cycles or compiled (``kernels``); the only
+Python loops run over a handful of erosion widths (repairs) and over repair rounds. Notation:
+``s`` arc length of the tool tip (m), ``x = v²`` squared path speed (m²/s²), channel 0 is the
+tool tip, channels 1..5 the axes X, Y, Z, A, C (see docs/interpolation.md for the derivation of
+each bound).
 """
 
 from __future__ import annotations
@@ -19,6 +20,12 @@ from scipy.ndimage import maximum_filter1d, minimum_filter1d
 from shared.axes import N_AXES, Axis
 from shared.kinematics import AcHeadKinematics
 from twin_server.interpolation.arclength import ArcLengthTable
+from twin_server.interpolation.kernels import (
+    grid_derivatives_into,
+    neighbour_max_inplace,
+    pose_into,
+    sample_into,
+)
 from twin_server.interpolation.options import InterpolationError
 from twin_server.interpolation.singularity import RotaryCommand
 from twin_server.toolpath.nurbs import DualNurbsPath, OrientationForm
@@ -75,10 +82,11 @@ class PoseEvaluator:
         coef = np.empty((p + 1, 8, breaks.size - 1))
         for k in range(p + 1):
             coef[p - k] = spline(breaks[:-1], nu=k).T / math.factorial(k)
-        return cls(path, breaks, coef)
+        return cls(path, breaks, np.ascontiguousarray(coef))
 
     def homogeneous(self, u: Array) -> Array:
-        """Homogeneous coordinates ``(8, n)`` at ``u (n,)``: rows w P, w, w2 Q, w2."""
+        """Homogeneous coordinates ``(8, n)`` at ``u (n,)``: rows w P, w, w2 Q, w2 (numpy; the
+        same Horner scheme as the compiled :meth:`pose`)."""
         idx = np.searchsorted(self.breaks, u, side="right") - 1
         np.clip(idx, 0, self.breaks.size - 2, out=idx)
         dx = u - self.breaks[idx]
@@ -92,60 +100,21 @@ class PoseEvaluator:
         """Tips ``(n, 3)`` m and unit orientations ``(n, 3)`` at parameters ``u (n,)``.
 
         Both are transposed views of ``(3, n)`` arrays (Fortran order): column access is
-        contiguous.
+        contiguous. One compiled pass (:func:`~twin_server.interpolation.kernels.pose_into`).
         """
-        h = self.homogeneous(u)
-        tip = h[0:3] / h[3]
-        raw = h[4:7] / h[7]
-        if self.path.form is OrientationForm.SECOND_POINT:
-            raw -= tip
-        norm = np.sqrt(raw[0] * raw[0] + raw[1] * raw[1] + raw[2] * raw[2])
-        if not np.all(norm > 1e-12):
-            i = int(np.argmax(~(norm > 1e-12)))
-            raise InterpolationError(f"the tool orientation is zero at u = {u[i]:.9g}")
-        raw /= norm
+        uu = np.ascontiguousarray(u, dtype=np.float64)
+        tip = np.empty((3, uu.size))
+        raw = np.empty((3, uu.size))
+        second = self.path.form is OrientationForm.SECOND_POINT
+        i = pose_into(uu, self.breaks, self.coef, second, tip, raw)
+        if i >= 0:
+            raise InterpolationError(f"the tool orientation is zero at u = {uu[i]:.9g}")
         return tip.T, raw.T
 
 
 def pose_many(path: DualNurbsPath, u: Array) -> tuple[Array, Array]:
     """Tips ``(n, 3)`` m and unit orientations ``(n, 3)`` at ``u (n,)`` (one-off evaluations)."""
     return PoseEvaluator.build(path).pose(u)
-
-
-def _derivatives(f: Array, h: float) -> tuple[Array, Array, Array]:
-    """First three derivatives of rows ``f (d, N)`` on a uniform grid of step h (central).
-
-    ``(f[i+1] - f[i-1]) / 2h``, ``(f[i+1] - 2 f[i] + f[i-1]) / h²`` and
-    ``(f[i+2] - 2 f[i+1] + 2 f[i-1] - f[i-2]) / 2h³``, written with few temporaries; the ends copy
-    their nearest interior value.
-    """
-    d1 = np.empty_like(f)
-    d2 = np.empty_like(f)
-    d3 = np.empty_like(f)
-    np.subtract(f[:, 2:], f[:, :-2], out=d1[:, 1:-1])
-    d1[:, 1:-1] *= 0.5 / h
-    inner = d2[:, 1:-1]
-    np.add(f[:, 2:], f[:, :-2], out=inner)
-    inner -= 2.0 * f[:, 1:-1]
-    inner *= 1.0 / (h * h)
-    # f[i+2] - f[i-2] - 2 (f[i+1] - f[i-1]) with f[i+1] - f[i-1] = 2 h d1[i].
-    core = d3[:, 2:-2]
-    np.subtract(f[:, 4:], f[:, :-4], out=core)
-    core *= 0.5 / h**3
-    core -= (2.0 / (h * h)) * d1[:, 2:-2]
-    d1[:, 0], d1[:, -1] = d1[:, 1], d1[:, -2]
-    d2[:, 0], d2[:, -1] = d2[:, 1], d2[:, -2]
-    d3[:, 0] = d3[:, 1] = d3[:, 2]
-    d3[:, -1] = d3[:, -2] = d3[:, -3]
-    return d1, d2, d3
-
-
-def _neighbour_max(x: Array) -> Array:
-    """Max of each grid value and its two neighbours along the last axis (peaks between samples)."""
-    out = x.copy()
-    np.maximum(out[..., 1:], x[..., :-1], out=out[..., 1:])
-    np.maximum(out[..., :-1], x[..., 1:], out=out[..., :-1])
-    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,6 +136,9 @@ class PathGrid:
     rotary : RotaryCommand
         C along the path, planned near the singularity (module ``singularity``); every axis
         command of this path comes from its :meth:`~RotaryCommand.axes`.
+    rotary_rate : ndarray, shape (N,)
+        ``max(|dA/ds|, |dC/ds|)`` at each point (including the peaks between points found by
+        resampling), rad/m: what decides whether the grid is refined.
     """
 
     h: float
@@ -176,6 +148,7 @@ class PathGrid:
     d3: Array
     curvature: Array
     rotary: RotaryCommand
+    rotary_rate: Array
 
     @classmethod
     def sample(
@@ -187,13 +160,41 @@ class PathGrid:
         step_m: float,
         cone_rad: float,
         tolerance_rad: float,
+        refine_max: int = 1,
+        max_points: int = 2_000_000,
     ) -> PathGrid:
         """Sample ``path`` every ``step_m`` (or finer: at least 8 intervals) of tip arc length.
 
         Within ``cone_rad`` of the C axis the commanded orientation may deviate from the
-        programmed one by up to ``tolerance_rad`` (:class:`RotaryCommand`).
+        programmed one by up to ``tolerance_rad`` (:class:`RotaryCommand`). Where A or C turn by
+        more than :data:`REFINE_ROTARY_STEP_RAD` per step the whole grid is sampled again up to
+        ``refine_max`` times finer (at most ``max_points`` points): the limit curve then follows
+        a fast rotary turn instead of spreading its peak over whole coarse steps.
         """
-        n = max(8, math.ceil(table.length_m / step_m))
+        grid = cls._sample_at(path, evaluator, table, kinematics, step_m, cone_rad, tolerance_rad)
+        if refine_max <= 1:
+            return grid
+        rate = float(grid.rotary_rate.max())
+        factor = min(refine_max, math.ceil(rate * grid.h / REFINE_ROTARY_STEP_RAD))
+        factor = min(factor, max(1, (max_points - 1) // grid.s.size))
+        if factor <= 1:
+            return grid
+        return cls._sample_at(
+            path, evaluator, table, kinematics, grid.h / factor, cone_rad, tolerance_rad
+        )
+
+    @classmethod
+    def _sample_at(
+        cls,
+        path: DualNurbsPath,
+        evaluator: PoseEvaluator,
+        table: ArcLengthTable,
+        kinematics: AcHeadKinematics,
+        step_m: float,
+        cone_rad: float,
+        tolerance_rad: float,
+    ) -> PathGrid:
+        n = max(8, math.ceil(table.length_m / step_m - 1e-9))
         s = np.linspace(0.0, table.length_m, n + 1)
         h = table.length_m / n
         u = table.u_of_s(s)
@@ -205,22 +206,20 @@ class PathGrid:
             kinematics,
             cone_rad,
             tolerance_rad,
+            table.u_of_s,
         )
         q = rotary.axes(s, tip, ori)
         # Channel-major (6, N): differences and reductions run along contiguous rows.
-        t1, t2, t3 = _derivatives(np.ascontiguousarray(tip.T), h)
-        q1, q2, q3 = _derivatives(np.ascontiguousarray(q.T), h)
         d1 = np.empty((N_CHANNELS, n + 1))
         d2 = np.empty((N_CHANNELS, n + 1))
         d3 = np.empty((N_CHANNELS, n + 1))
-        for d, tv, qv in ((d1, t1, q1), (d2, t2, q2), (d3, t3, q3)):
-            d[0] = np.sqrt(tv[0] * tv[0] + tv[1] * tv[1] + tv[2] * tv[2])
-            np.abs(qv, out=d[1:])
+        grid_derivatives_into(tip.T, np.ascontiguousarray(q.T), h, d1, d2, d3)
         curvature = d2[0].copy()
         _refine_rotary(s, h, evaluator, table, rotary, d1, d2, d3)
+        rotary_rate = np.maximum(d1[1 + Axis.A], d1[1 + Axis.C])
         for d in (d1, d2, d3):
-            d[:] = _neighbour_max(d)
-        return cls(h, s, d1, d2, d3, curvature, rotary)
+            neighbour_max_inplace(d)
+        return cls(h, s, d1, d2, d3, curvature, rotary, rotary_rate)
 
 
 def _refine_rotary(
@@ -385,15 +384,9 @@ def sample_in_time(s: Array, x: Array, dt_s: float, max_cycles: int) -> Array:
         raise InterpolationError(
             f"the schedule needs {k_end} cycles, more than max_cycles = {max_cycles}"
         )
-    tau = np.arange(k_end + 1) * dt_s
-    idx = np.searchsorted(t, tau, side="right") - 1
-    np.clip(idx, 0, v.size - 2, out=idx)
-    delta = np.minimum(tau - t[idx], cell_t[idx])
-    acc = (x[idx + 1] - x[idx]) / (2.0 * h)
-    out = s[idx] + v[idx] * delta + 0.5 * acc * delta * delta
-    out[-1] = s[-1]
-    np.minimum(out, s[-1], out=out)
-    return np.maximum.accumulate(out)
+    out = np.empty(k_end + 1)
+    sample_into(s, x, v, t, cell_t, h, dt_s, out)
+    return out
 
 
 def jerk_filter(s_k: Array, m: int) -> Array:

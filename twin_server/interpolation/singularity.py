@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import piqp  # type: ignore[import-untyped]  # no stubs or py.typed marker
@@ -22,10 +22,13 @@ from numpy.typing import NDArray
 from scipy.interpolate import BSpline, make_interp_spline
 
 from shared.axes import N_AXES, Axis
+from shared.errors import KinematicsError
 from shared.kinematics import AcHeadKinematics
+from twin_server.interpolation.kernels import axes_into
 
 Array = NDArray[np.float64]
 PoseAt = Callable[[Array], tuple[Array, Array]]
+UOfS = Callable[[Array], Array]
 
 PIN_POINTS = 6
 """Grid points beyond each cone edge where the planned C equals the inverse kinematics (a smooth
@@ -43,6 +46,8 @@ SLOPE_LENGTH_M = 0.01
 """The QP minimises the integral of C''² + C'² / SLOPE_LENGTH_M² over s: mostly smoothness,
 and of two equally smooth curves the one that turns C less."""
 _RIDGE = 1e-12
+_NO_FIXED = np.empty(0)  # no sample of a call lies in a planned stretch
+_NO_TRAVEL = (np.full(N_AXES, -np.inf), np.full(N_AXES, np.inf))
 
 
 def tilt_and_azimuth(ori: Array) -> tuple[Array, Array]:
@@ -82,12 +87,26 @@ class RotaryCommand:
         nearest to.
     regions : tuple of SingularRegion
         The stretches near the singularity, in order of s.
+    u_of_s : callable or None
+        Path parameter of arc lengths (named in travel errors), when known.
     """
 
     kinematics: AcHeadKinematics
     s_grid: Array
     c_grid: Array
     regions: tuple[SingularRegion, ...]
+    u_of_s: UOfS | None = None
+    _geometry: Array = field(init=False, repr=False)
+    _travel: tuple[Array, Array] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        kin = self.kinematics
+        object.__setattr__(self, "_geometry", np.asarray(kin.geometry, dtype=np.float64))
+        travel = (
+            np.asarray(kin.travel_min, dtype=np.float64),
+            np.asarray(kin.travel_max, dtype=np.float64),
+        )
+        object.__setattr__(self, "_travel", travel)
 
     @classmethod
     def plan(
@@ -98,11 +117,15 @@ class RotaryCommand:
         kinematics: AcHeadKinematics,
         cone_rad: float,
         tolerance_rad: float,
+        u_of_s: UOfS | None = None,
     ) -> RotaryCommand:
         """Plan C on the grid ``s (N,)`` with programmed orientations ``ori (N, 3)``.
 
         ``pose_at(s)`` gives tips and orientations at other arc lengths (the finer planning grid
-        inside the cones).
+        inside the cones); ``u_of_s(s)`` the path parameter, for errors that say where.
+        The whole C curve is moved by the whole turns (half turns with the A sign flipped, when
+        negative tilt is reachable) that bring it inside C's travel, the fewest from the
+        principal start; :class:`KinematicsError` when none does.
         """
         period = math.pi if kinematics.negative_tilt_allowed else 2.0 * math.pi
         tilt, c_p = tilt_and_azimuth(ori)
@@ -134,7 +157,14 @@ class RotaryCommand:
             _unwrap_piece(c_p, lifted, 0, n - 1, period, start=True)
         elif pos < n - 1:
             _unwrap_piece(c_p, lifted, pos, n - 1, period, start=False)
-        return cls(kinematics, s, lifted, tuple(regions))
+        shift = _travel_shift(s, ori, lifted, kinematics, period, u_of_s)
+        if shift != 0.0:
+            lifted += shift
+            regions = [
+                SingularRegion(r.s_lo_m, r.s_hi_m, BSpline(r.c_rad.t, r.c_rad.c + shift, r.c_rad.k))
+                for r in regions
+            ]
+        return cls(kinematics, s, lifted, tuple(regions), u_of_s)
 
     def axes(self, s: Array, tip: Array, ori: Array, *, check_travel: bool = True) -> Array:
         """Axis commands ``(n, 5)`` at arc lengths ``s (n,)`` for programmed poses ``(n, 3)``.
@@ -143,31 +173,36 @@ class RotaryCommand:
         """
         kin = self.kinematics
         period = math.pi if kin.negative_tilt_allowed else 2.0 * math.pi
-        oi, oj, ok = ori[:, 0], ori[:, 1], ori[:, 2]
         ref = np.interp(s, self.s_grid, self.c_grid)
-        c = np.arctan2(-oi, oj)
-        c += period * np.round((ref - c) / period)
-        singular = np.hypot(oi, oj) < math.sin(kin.singular_tol_rad)
-        if np.any(singular):
-            c[singular] = ref[singular]
+        c_fixed = _NO_FIXED
         for region in self.regions:
             inside = np.flatnonzero((s >= region.s_lo_m) & (s <= region.s_hi_m))
             if inside.size:
-                c[inside] = region.c_rad(s[inside])
-        sc, cc = np.sin(c), np.cos(c)
-        a = np.arctan2(-oi * sc + oj * cc, -ok)
-        if not kin.negative_tilt_allowed:
-            np.maximum(a, 0.0, out=a)
-        sa, ca = np.sin(a), np.cos(a)
-        length = kin.tool_length_m
+                if c_fixed is _NO_FIXED:
+                    c_fixed = np.full(s.size, np.nan)
+                c_fixed[inside] = region.c_rad(s[inside])
         q = np.empty((s.size, N_AXES))
-        q[:, Axis.X] = tip[:, 0] + kin.x0_m - length * sa * sc
-        q[:, Axis.Y] = tip[:, 1] + kin.y0_m + length * sa * cc
-        q[:, Axis.Z] = tip[:, 2] + kin.z0_m - length * ca
-        q[:, Axis.A] = a + kin.a0_rad
-        q[:, Axis.C] = c + kin.c0_rad
         if check_travel:
-            kin.check_travel(q)
+            lo, hi = self._travel
+        else:
+            lo, hi = _NO_TRAVEL
+        bad = axes_into(
+            tip,
+            ori,
+            ref,
+            c_fixed,
+            period,
+            kin.negative_tilt_allowed,
+            math.sin(kin.singular_tol_rad),
+            self._geometry,
+            lo,
+            hi,
+            q,
+        )
+        if bad >= 0:
+            _check_travel(
+                q[bad // N_AXES : bad // N_AXES + 1], s[bad // N_AXES :], kin, self.u_of_s
+            )
         return q
 
     def commanded_orientation(self, q: Array) -> Array:
@@ -176,6 +211,78 @@ class RotaryCommand:
         c = q[:, Axis.C] - self.kinematics.c0_rad
         sa = np.sin(a)
         return np.column_stack([-sa * np.sin(c), sa * np.cos(c), -np.cos(a)])
+
+
+def _where(s_m: float, u_of_s: UOfS | None) -> str:
+    """``s = ... mm`` and, when known, ``(path parameter u = ...)``."""
+    text = f"s = {s_m * 1e3:.4f} mm"
+    if u_of_s is not None:
+        text += f" (path parameter u = {float(u_of_s(np.array([s_m]))[0]):.9g})"
+    return text
+
+
+def _check_travel(q: Array, s: Array, kin: AcHeadKinematics, u_of_s: UOfS | None) -> None:
+    """Raise :class:`KinematicsError` for the first sample of ``q (n, 5)`` outside travel,
+    naming the axis, its value, the travel and the place on the path."""
+    lo = np.asarray(kin.travel_min)
+    hi = np.asarray(kin.travel_max)
+    bad = (q < lo) | (q > hi)
+    if not np.any(bad):
+        return
+    i, ax = (int(v) for v in np.argwhere(bad)[0])
+    rotary = ax in (Axis.A, Axis.C)
+    scale, unit = (180.0 / math.pi, "deg") if rotary else (1e3, "mm")
+    raise KinematicsError(
+        f"axis {Axis(ax).name} = {q[i, ax] * scale:.6g} {unit} outside travel "
+        f"[{lo[ax] * scale:.6g}, {hi[ax] * scale:.6g}] {unit} at {_where(float(s[i]), u_of_s)}"
+    )
+
+
+def _travel_shift(
+    s: Array,
+    ori: Array,
+    lifted: Array,
+    kin: AcHeadKinematics,
+    period: float,
+    u_of_s: UOfS | None,
+) -> float:
+    """The multiple of ``period`` that moves the C curve ``lifted (N,)`` into C's travel.
+
+    Of the shifts that keep C (and, for an odd number of half turns, the A of the flipped sign)
+    inside travel the smallest is taken. Raises :class:`KinematicsError` when the curve spans
+    more than the travel or no shift fits, naming where C is lowest and highest.
+    """
+    lo_c = kin.travel_min[Axis.C] - kin.c0_rad
+    hi_c = kin.travel_max[Axis.C] - kin.c0_rad
+    c_min, c_max = float(lifted.min()), float(lifted.max())
+    k_lo = math.ceil((lo_c - c_min) / period - 1e-12)
+    k_hi = math.floor((hi_c - c_max) / period + 1e-12)
+    candidates = sorted(range(k_lo, k_hi + 1), key=lambda k: (abs(k), k))
+    if candidates and candidates[0] == 0:
+        return 0.0
+    a_lo = kin.travel_min[Axis.A] - kin.a0_rad
+    a_hi = kin.travel_max[Axis.A] - kin.a0_rad
+    a = np.arctan2(-ori[:, 0] * np.sin(lifted) + ori[:, 1] * np.cos(lifted), -ori[:, 2])
+    a_min, a_max = float(a.min()), float(a.max())
+    for k in candidates:
+        flipped = period < 2.0 * math.pi and k % 2 == 1
+        lo_a, hi_a = (-a_max, -a_min) if flipped else (a_min, a_max)
+        if lo_a >= a_lo and hi_a <= a_hi:
+            return k * period
+    deg = 180.0 / math.pi
+    i_min, i_max = int(np.argmin(lifted)), int(np.argmax(lifted))
+    travel = f"[{kin.travel_min[Axis.C] * deg:.6g}, {kin.travel_max[Axis.C] * deg:.6g}] deg"
+    if not candidates:
+        why = (
+            f"C must turn through {(c_max - c_min) * deg:.6g} deg along the path, more than its "
+            f"travel {travel} allows (unwound on the branch that never flips)"
+        )
+    else:
+        why = f"no whole turn of C fits its travel {travel} with A inside its travel"
+    raise KinematicsError(
+        f"axis C outside travel: {why}; C is lowest at {_where(float(s[i_min]), u_of_s)} "
+        f"and highest at {_where(float(s[i_max]), u_of_s)}"
+    )
 
 
 def deviation_rad(programmed: Array, commanded: Array) -> Array:

@@ -1,0 +1,318 @@
+"""Compiled per-sample kernels of the interpolator: pose of both curves, axis commands, the
+limit check's peaks. One pass each over trusted arrays, no temporaries (numba, cached).
+
+The callers (``PoseEvaluator.pose``, ``RotaryCommand.axes``, the repair loop) validate once and
+keep the numpy definitions of the same arithmetic for what runs rarely (errors, breach details).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+@numba.njit(cache=True)
+def pose_into(
+    u: Array,
+    breaks: Array,
+    coef: Array,
+    second_point: bool,
+    tip: Array,
+    ori: Array,
+) -> int:
+    """Tips and unit orientations of a dual NURBS at ``u (n,)`` into ``tip``, ``ori (3, n)``.
+
+    ``coef (p + 1, 8, m)``: Taylor coefficients of ``(w P, w, w2 Q, w2)`` at each span start
+    ``breaks[:-1]`` (:class:`~twin_server.interpolation.schedule.PoseEvaluator`). With
+    ``second_point`` the second curve is a point on the tool axis, else the orientation itself.
+    Returns the first index whose orientation is (near) zero, or -1.
+    """
+    n = u.size
+    last = breaks.size - 2
+    p1 = coef.shape[0]
+    h = np.empty(8)
+    bad = -1
+    k = 0
+    for i in range(n):
+        ui = u[i]
+        # The span of ui: the last break <= ui (clipped to the spans). Samples mostly come in
+        # order, so walk on from the previous span; search when ui went back or far ahead.
+        if ui < breaks[k] or (k + 8 <= last and breaks[k + 8] <= ui):
+            k = np.searchsorted(breaks, ui, side="right") - 1
+            if k < 0:
+                k = 0
+        while k < last and breaks[k + 1] <= ui:
+            k += 1
+        if k > last:
+            k = last
+        dx = ui - breaks[k]
+        for c in range(8):
+            acc = coef[0, c, k]
+            for d in range(1, p1):
+                acc = acc * dx + coef[d, c, k]
+            h[c] = acc
+        px = h[0] / h[3]
+        py = h[1] / h[3]
+        pz = h[2] / h[3]
+        ox = h[4] / h[7]
+        oy = h[5] / h[7]
+        oz = h[6] / h[7]
+        if second_point:
+            ox -= px
+            oy -= py
+            oz -= pz
+        norm = math.sqrt(ox * ox + oy * oy + oz * oz)
+        if not norm > 1e-12:
+            if bad < 0:
+                bad = i
+            norm = 1.0
+        tip[0, i] = px
+        tip[1, i] = py
+        tip[2, i] = pz
+        ori[0, i] = ox / norm
+        ori[1, i] = oy / norm
+        ori[2, i] = oz / norm
+    return bad
+
+
+@numba.njit(cache=True)
+def axes_into(
+    tip: Array,
+    ori: Array,
+    ref: Array,
+    c_fixed: Array,
+    period: float,
+    negative_tilt: bool,
+    sin_singular: float,
+    geometry: Array,
+    lo: Array,
+    hi: Array,
+    q: Array,
+) -> int:
+    """Axis commands ``q (n, 5)`` of poses ``tip``, ``ori (n, 3)`` (RTCP inverse kinematics).
+
+    C of sample i: ``c_fixed[i]`` when that is not NaN (planned near the singularity; an empty
+    ``c_fixed`` means none is), the reference ``ref[i]`` when the tool is along the C axis
+    (``|(oi, oj)| < sin_singular``), else the branch of the azimuth nearest ``ref[i]`` (branches
+    ``period`` apart). A is the projection of the orientation onto the plane C selects (>= 0
+    unless ``negative_tilt``); X, Y, Z keep the tip. ``geometry`` is ``(L, x0, y0, z0, a0, c0)``.
+    Returns ``5 i + axis`` of the first value outside ``[lo, hi] (5,)``, or -1.
+    """
+    n = tip.shape[0]
+    fixed = c_fixed.size > 0
+    length = geometry[0]
+    bad = -1
+    for i in range(n):
+        oi = ori[i, 0]
+        oj = ori[i, 1]
+        ok = ori[i, 2]
+        c = np.nan
+        if fixed:
+            c = c_fixed[i]
+        r = math.sqrt(oi * oi + oj * oj)  # math.hypot costs 20 ns more per call
+        if math.isnan(c) and r >= sin_singular:
+            # The azimuth branch nearest the reference; its sine and cosine follow from the
+            # orientation itself (a half turn flips both), and so do those of A.
+            c = math.atan2(-oi, oj)
+            turns = np.round((ref[i] - c) / period)
+            c += period * turns
+            sign = 1.0 if period > 4.0 or turns % 2.0 == 0.0 else -1.0
+            sc = -sign * oi / r
+            cc = sign * oj / r
+            n_a = sign * r
+            a = math.atan2(n_a, -ok)
+            hyp = math.sqrt(n_a * n_a + ok * ok)
+            sa = n_a / hyp
+            ca = -ok / hyp
+        else:
+            if math.isnan(c):
+                c = ref[i]
+            sc = math.sin(c)
+            cc = math.cos(c)
+            n_a = -oi * sc + oj * cc
+            a = math.atan2(n_a, -ok)
+            sa = math.sin(a)
+            ca = math.cos(a)
+        if not negative_tilt and a < 0.0:
+            a = 0.0
+            sa = 0.0
+            ca = 1.0
+        q[i, 0] = tip[i, 0] + geometry[1] - length * sa * sc
+        q[i, 1] = tip[i, 1] + geometry[2] + length * sa * cc
+        q[i, 2] = tip[i, 2] + geometry[3] - length * ca
+        q[i, 3] = a + geometry[4]
+        q[i, 4] = c + geometry[5]
+        if bad < 0:
+            for ax in range(5):
+                if q[i, ax] < lo[ax] or q[i, ax] > hi[ax]:
+                    bad = 5 * i + ax
+                    break
+    return bad
+
+
+@numba.njit(cache=True)
+def within_limits(
+    axes: Array, tip: Array, v_lim: Array, a_lim: Array, j_lim: Array, tip_a: float, tip_j: float
+) -> bool:
+    """Whether every rest-padded difference of ``axes (n, 5)`` and ``tip (n, 3)`` is in its limit.
+
+    The same differences as :func:`shared.command_limits.rest_differences` with ``dt = 1``
+    (three copies of the first and last sample, then first, second, third differences, in the
+    same order of operations): ``|Δq| <= v_lim``, ``|Δ²q| <= a_lim``, ``|Δ³q| <= j_lim`` per
+    axis ``(5,)`` and ``|Δ²P| <= tip_a``, ``|Δ³P| <= tip_j`` for the tip (limits times dt^k).
+    """
+    n = axes.shape[0]
+    m = n + 6  # padded length
+    for ax in range(5):
+        p2 = axes[0, ax]  # the previous padded sample
+        v1 = 0.0  # the previous first difference
+        a0 = 0.0  # the previous second difference
+        for j in range(1, m):
+            k = j - 3
+            if k < 0:
+                k = 0
+            elif k > n - 1:
+                k = n - 1
+            p3 = axes[k, ax]
+            v = p3 - p2
+            if abs(v) > v_lim[ax]:
+                return False
+            if j >= 2:
+                acc = v - v1
+                if abs(acc) > a_lim[ax]:
+                    return False
+                if j >= 3 and abs(acc - a0) > j_lim[ax]:
+                    return False
+                a0 = acc
+            v1 = v
+            p2 = p3
+    ta2 = tip_a * tip_a
+    tj2 = tip_j * tip_j
+    prev = np.empty((3, 3))  # rows: last position, last velocity, last acceleration
+    for j in range(1, m):
+        k = j - 3
+        if k < 0:
+            k = 0
+        elif k > n - 1:
+            k = n - 1
+        na = 0.0
+        nj = 0.0
+        for c in range(3):
+            x = tip[k, c]
+            if j == 1:
+                prev[0, c] = tip[0, c]
+            v = x - prev[0, c]
+            acc = v - prev[1, c] if j >= 2 else 0.0
+            jerk = acc - prev[2, c] if j >= 3 else 0.0
+            na += acc * acc
+            nj += jerk * jerk
+            prev[0, c] = x
+            prev[1, c] = v
+            prev[2, c] = acc
+        if j >= 2 and na > ta2:
+            return False
+        if j >= 3 and nj > tj2:
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def grid_derivatives_into(tip: Array, q: Array, h: float, d1: Array, d2: Array, d3: Array) -> None:
+    """Magnitudes of the first three derivatives along a uniform grid of step h into
+    ``d1, d2, d3 (6, N)``: row 0 the norms of the tip's ``(3, N)``, rows 1..5 the absolute
+    values of the axes' ``q (5, N)``.
+
+    Central differences ``(f[i+1] - f[i-1]) / 2h``, ``(f[i+1] - 2 f[i] + f[i-1]) / h²`` and
+    ``(f[i+2] - 2 f[i+1] + 2 f[i-1] - f[i-2]) / 2h³``; the ends copy their nearest interior value.
+    Written straight into the outputs (no per-row temporaries: fresh large arrays cost page
+    faults that dominate a pass this simple).
+    """
+    n = tip.shape[1]
+    c1 = 0.5 / h
+    c2 = 1.0 / (h * h)
+    c3 = 0.5 / (h * h * h)
+    for i in range(n):
+        d1[0, i] = 0.0
+        d2[0, i] = 0.0
+        d3[0, i] = 0.0
+    for r in range(3):
+        x = tip[r]
+        for i in range(1, n - 1):
+            v = (x[i + 1] - x[i - 1]) * c1
+            d1[0, i] += v * v
+            v = (x[i + 1] - 2.0 * x[i] + x[i - 1]) * c2
+            d2[0, i] += v * v
+        for i in range(2, n - 2):
+            v = (x[i + 2] - x[i - 2] - 2.0 * (x[i + 1] - x[i - 1])) * c3
+            d3[0, i] += v * v
+    for i in range(n):
+        d1[0, i] = math.sqrt(d1[0, i])
+        d2[0, i] = math.sqrt(d2[0, i])
+        d3[0, i] = math.sqrt(d3[0, i])
+    for r in range(5):
+        x = q[r]
+        for i in range(1, n - 1):
+            d1[r + 1, i] = abs(x[i + 1] - x[i - 1]) * c1
+            d2[r + 1, i] = abs(x[i + 1] - 2.0 * x[i] + x[i - 1]) * c2
+        for i in range(2, n - 2):
+            d3[r + 1, i] = abs(x[i + 2] - x[i - 2] - 2.0 * (x[i + 1] - x[i - 1])) * c3
+    for r in range(6):
+        d1[r, 0] = d1[r, 1]
+        d1[r, n - 1] = d1[r, n - 2]
+        d2[r, 0] = d2[r, 1]
+        d2[r, n - 1] = d2[r, n - 2]
+        d3[r, 0] = d3[r, 1] = d3[r, 2]
+        d3[r, n - 1] = d3[r, n - 2] = d3[r, n - 3]
+
+
+@numba.njit(cache=True)
+def neighbour_max_inplace(x: Array) -> None:
+    """Each value of the rows of ``x (d, N)`` becomes the max of itself and its two neighbours."""
+    rows, n = x.shape
+    for r in range(rows):
+        prev = x[r, 0]
+        for i in range(n):
+            cur = x[r, i]
+            best = cur if cur > prev else prev
+            if i + 1 < n and x[r, i + 1] > best:
+                best = x[r, i + 1]
+            prev = cur
+            x[r, i] = best
+
+
+@numba.njit(cache=True)
+def sample_into(
+    s: Array, x: Array, v: Array, t: Array, cell_t: Array, h: float, dt_s: float, out: Array
+) -> None:
+    """Positions at ``tau_k = k dt`` (``out (K + 1,)``) of a profile with constant acceleration
+    per grid cell: cell i starts at time ``t[i]`` at ``s[i]`` with speed ``v[i]`` and
+    acceleration ``(x[i+1] - x[i]) / 2h`` (``x = v²``) for ``cell_t[i]``.
+
+    One merge of the two sorted time axes; the result is clipped to the path end, ends on it
+    and never decreases (the numpy reading: ``searchsorted``, gather, ``maximum.accumulate``).
+    """
+    n_cells = v.size - 1
+    end = s[s.size - 1]
+    i = 0
+    best = -np.inf
+    k_last = out.size - 1
+    for k in range(k_last + 1):
+        tau = k * dt_s
+        while i < n_cells - 1 and t[i + 1] <= tau:
+            i += 1
+        delta = tau - t[i]
+        if delta > cell_t[i]:
+            delta = cell_t[i]
+        acc = (x[i + 1] - x[i]) / (2.0 * h)
+        pos = s[i] + v[i] * delta + 0.5 * acc * delta * delta
+        if k == k_last or pos > end:
+            pos = end
+        if pos < best:
+            pos = best
+        best = pos
+        out[k] = pos
