@@ -392,11 +392,6 @@ def _du_max_literals(tree: ast.AST) -> list[int]:
     return lines
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="twin_server/jobs/runner.py (another engineer's file) still spells "
-    "(2e-5, 2e-5, 2e-5, 0.02, 0.02); use shared.feedback.DU_MAX_PAPER",
-)
 def test_the_paper_du_max_is_spelled_once() -> None:
     spelled = [
         f"{m.name} line {line}" for m in _modules().values() for line in _du_max_literals(m.tree)

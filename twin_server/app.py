@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import logging
 import secrets
-import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -18,6 +17,8 @@ from sqlalchemy.orm import Session
 
 from shared.machine_file import load_machine
 from twin_server.api.errors import install_error_handlers
+from twin_server.api.guard import RequestGuard, allowed_host_names
+from twin_server.api.openapi import install_openapi
 from twin_server.api.routers import dashboard, jobs, machines, models, plans, toolpaths
 from twin_server.db.engine import check_schema, make_engine, upgrade
 from twin_server.db.models import MachineRow
@@ -35,7 +36,10 @@ log = logging.getLogger(__name__)
 
 def resolve_api_token(settings: TwinSettings) -> str | None:
     """The token state-changing requests need: the setting; beyond loopback without a setting,
-    one generated at first start (kept in ``token_file`` and printed); on loopback, none."""
+    one generated at first start (kept in ``token_file``, mode 600); on loopback, none.
+
+    The log names the file, never the token: logs are read by more people than the operator.
+    """
     if settings.api_token is not None:
         return settings.api_token.get_secret_value()
     if not settings.binds_beyond_loopback:
@@ -47,9 +51,7 @@ def resolve_api_token(settings: TwinSettings) -> str | None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(token + "\n", encoding="utf-8")
     path.chmod(0o600)
-    print(
-        f"twin-server: generated API token (kept in {path}): {token}", file=sys.stderr, flush=True
-    )
+    log.warning("generated an API token, kept in %s (mode 600): read it there", path)
     return token
 
 
@@ -82,7 +84,12 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
     url = settings.effective_database_url
     if migrate:
         upgrade(url)
-    engine = make_engine(url)
+    engine = make_engine(
+        url,
+        connect_timeout_s=settings.db_connect_timeout_s,
+        statement_timeout_s=settings.db_statement_timeout_s,
+        pool_timeout_s=settings.db_pool_timeout_s,
+    )
     check_schema(engine)
     registry = MachineRegistry(
         settings.machines, settings.status_poll_s, settings.status_stale_s, settings.ads_timeout_ms
@@ -97,7 +104,9 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
     job_service = JobService(
         engine, registry, plan_service, sample_store(engine), writer,
         watchdog_s=settings.watchdog_s, ads_timeout_ms=settings.ads_timeout_ms,
-        flush_s=settings.history_flush_s,
+        flush_s=settings.history_flush_s, retry_max_s=settings.storage_retry_max_s,
+        final_state_wait_s=settings.final_state_wait_s,
+        shutdown_flush_s=settings.shutdown_flush_s,
     )  # fmt: skip
 
     @asynccontextmanager
@@ -133,6 +142,13 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
     app.state.models.load_promoted()
     app.state.improve = ImproveService(app.state.models)
     install_error_handlers(app)
+    install_openapi(app, [m.id for m in settings.machines])
+    app.add_middleware(
+        RequestGuard,
+        allowed_hosts=allowed_host_names(settings),
+        allowed_origins=settings.allowed_origins,
+        api_prefix=API_PREFIX + "/",
+    )
     for module in (toolpaths, plans, machines, jobs):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(models.router, prefix=API_PREFIX)

@@ -8,12 +8,13 @@ A block is one row holding consecutive cycles as raw contract records (``SAMPLE_
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from sqlalchemy import Engine, delete, func, insert, select
+from sqlalchemy.dialects import postgresql, sqlite
 
 from shared.ads_contract import COMMAND_DTYPE, SAMPLE_DTYPE
 from shared.errors import ContourTwinError
@@ -25,6 +26,22 @@ MAX_BLOCK_CYCLES = 8192
 
 class HistoryError(ContourTwinError, ValueError):
     """A block that breaks the storage rules (wrong size, non-contiguous cycles)."""
+
+
+def block_gaps(
+    blocks: Iterable[tuple[int, int]], expected_cycles: int | None = None
+) -> list[tuple[int, int]]:
+    """Missing cycle ranges ``[from, to)`` between blocks ``(first_cycle, n_cycles)`` sorted by
+    first cycle (and up to ``expected_cycles``)."""
+    out = []
+    nxt = 0
+    for first, n in blocks:
+        if first > nxt:
+            out.append((nxt, int(first)))
+        nxt = max(nxt, int(first) + int(n))
+    if expected_cycles is not None and nxt < expected_cycles:
+        out.append((nxt, expected_cycles))
+    return out
 
 
 class BlockStore:
@@ -58,7 +75,11 @@ class BlockStore:
         self.append_grouped({owner_id: list(blocks)})
 
     def append_grouped(self, blocks: dict[str, list[tuple[int, NDArray[Any]]]]) -> None:
-        """Insert blocks of several owners in one transaction (all or nothing)."""
+        """Insert blocks of several owners in one transaction (all or nothing).
+
+        A block whose (owner, first cycle) is already stored is skipped: a batch retried after
+        its commit succeeded but the reply was lost (the database went away) is not an error.
+        """
         rows = []
         for owner_id, owner_blocks in blocks.items():
             for first, rec in owner_blocks:
@@ -73,7 +94,15 @@ class BlockStore:
                 )
         if rows:
             with self._engine.begin() as conn:
-                conn.execute(insert(self._row), rows)
+                conn.execute(self._insert_skipping_stored(), rows)
+
+    def _insert_skipping_stored(self) -> Any:
+        dialect = self._engine.dialect.name
+        if dialect == "postgresql":
+            return postgresql.insert(self._row).on_conflict_do_nothing()
+        if dialect == "sqlite":
+            return sqlite.insert(self._row).on_conflict_do_nothing()
+        return insert(self._row)  # pragma: no cover - the two supported back-ends are above
 
     def count(self, owner_id: str) -> int:
         """Cycles stored for ``owner_id``."""
@@ -156,16 +185,9 @@ class BlockStore:
             .where(self._owner == owner_id)
             .order_by(self._row.first_cycle)
         )
-        out = []
-        nxt = 0
         with self._engine.connect() as conn:
-            for first, n in conn.execute(stmt):
-                if first > nxt:
-                    out.append((nxt, int(first)))
-                nxt = max(nxt, int(first) + int(n))
-        if expected_cycles is not None and nxt < expected_cycles:
-            out.append((nxt, expected_cycles))
-        return out
+            rows = [(int(first), int(n)) for first, n in conn.execute(stmt)]
+        return block_gaps(rows, expected_cycles)
 
     def delete(self, owner_id: str) -> None:
         with self._engine.begin() as conn:
@@ -175,9 +197,10 @@ class BlockStore:
 class HistoryWriter:
     """Write-behind buffer: blocks are queued and stored by :meth:`flush`, all pending blocks of
     all jobs in one transaction (group commit). When the database is unavailable the blocks stay
-    queued, nothing is lost, and the next flush retries; past ``max_pending_cycles`` the writer
-    reports overflow so the caller can fail the job cleanly instead of growing without bound.
-    Thread-safe.
+    queued, nothing is lost, and the next flush retries; past ``max_pending_cycles`` (queued plus
+    the batch a flush is writing) the writer reports overflow so the caller can fail the job
+    cleanly instead of growing without bound. :meth:`add` never waits on the database (a flush
+    holds the queue's lock only to take the batch). Thread-safe.
     """
 
     def __init__(self, store: BlockStore, max_pending_cycles: int = 2_000_000) -> None:
@@ -188,17 +211,26 @@ class HistoryWriter:
         self._flush_lock = threading.Lock()
         self._pending: list[tuple[str, int, NDArray[Any]]] = []
         self._pending_cycles = 0
+        self._inflight_cycles = 0
+        self._owners: dict[str, int] = {}
+        """Blocks not yet committed (queued or in a flush) per owner."""
         self.max_pending_cycles = max_pending_cycles
         self.last_error: str | None = None
         self.written_cycles = 0
 
     @property
     def pending_cycles(self) -> int:
-        return self._pending_cycles
+        """Cycles not yet committed: queued plus those of a flush in progress."""
+        return self._pending_cycles + self._inflight_cycles
 
     @property
     def overflowing(self) -> bool:
-        return self._pending_cycles > self.max_pending_cycles
+        return self.pending_cycles > self.max_pending_cycles
+
+    def has_pending(self, owner_id: str) -> bool:
+        """Whether blocks of ``owner_id`` are still to be committed."""
+        with self._lock:
+            return owner_id in self._owners
 
     def add(self, owner_id: str, first_cycle: int, records: NDArray[Any]) -> None:
         """Queue one block (validated now, so a bad block never reaches the queue)."""
@@ -206,6 +238,7 @@ class HistoryWriter:
         with self._lock:
             self._pending.append((owner_id, first_cycle, records))
             self._pending_cycles += records.shape[0]
+            self._owners[owner_id] = self._owners.get(owner_id, 0) + 1
 
     def flush(self) -> int:
         """Store everything queued in one transaction; returns cycles written (0 on failure)."""
@@ -218,6 +251,7 @@ class HistoryWriter:
             self._pending = []
             n = self._pending_cycles
             self._pending_cycles = 0
+            self._inflight_cycles = n
         if not batch:
             return 0
         by_owner: dict[str, list[tuple[int, NDArray[Any]]]] = {}
@@ -229,8 +263,17 @@ class HistoryWriter:
             with self._lock:
                 self._pending = batch + self._pending
                 self._pending_cycles += n
+                self._inflight_cycles = 0
             self.last_error = f"{type(exc).__name__}: {exc}"
             return 0
+        with self._lock:
+            self._inflight_cycles = 0
+            for owner, blocks in by_owner.items():
+                left = self._owners[owner] - len(blocks)
+                if left:
+                    self._owners[owner] = left
+                else:
+                    del self._owners[owner]
         self.last_error = None
         self.written_cycles += n
         return n

@@ -48,7 +48,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:  # pydantic's ValidationError of a setting
         print(f"twin-server: invalid settings: {exc}", file=sys.stderr)
         return 2
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning")
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level="warning", server_header=False
+    )
     server = _Server(config)
     server.ready_line = (
         f"twin-server ready: http://{settings.host}:{settings.port} "

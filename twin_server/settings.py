@@ -24,6 +24,9 @@ from pydantic_settings import (
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MACHINE_FILE = PROJECT_ROOT / "machines" / "well_damped_ac_head.toml"
 NET_ID_PATTERN = r"^\d{1,3}(\.\d{1,3}){5}$"
+ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+"""Machine ids and every id the API hands out (toolpaths, plans, jobs are 32 hex digits)."""
+ORIGIN_PATTERN = r"^https?://[^/\s]+$"
 
 
 class MachineConfig(BaseModel):
@@ -31,7 +34,7 @@ class MachineConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    id: Annotated[str, Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
+    id: Annotated[str, Field(pattern=ID_PATTERN)]
     machine_file: Path = DEFAULT_MACHINE_FILE
     ams_net_id: Annotated[str, Field(pattern=NET_ID_PATTERN)]
     host: str = "127.0.0.1"
@@ -53,9 +56,9 @@ class TwinSettings(BaseSettings):
     machines : tuple of MachineConfig
         The controllers; ``TWIN_MACHINES='[{"id": "m1", "ams_net_id": "127.0.0.2.1.1", ...}]'``.
     api_token : SecretStr or None
-        Token for state-changing requests (``Authorization: Bearer ...``), required once the
-        server binds beyond loopback. When unset there, one is generated at first start, printed,
-        and kept in ``token_file``.
+        Token for state-changing and costly requests (``Authorization: Bearer ...``), required
+        once the server binds beyond loopback. When unset there, one is generated at first start
+        and kept in ``token_file`` (mode 600; the log names the file, never the token).
     status_poll_s : float
         Period of each controller's status poll (100 ms).
     status_stale_s : float
@@ -79,6 +82,30 @@ class TwinSettings(BaseSettings):
     machine_file : Path
         The machine file of the twin used for toolpaths without a machine (G-code A/C import,
         interpolation endpoint).
+    db_connect_timeout_s : int
+        PostgreSQL: longest wait to open a connection (psycopg ``connect_timeout``, >= 2 s).
+    db_statement_timeout_s : float
+        PostgreSQL: ``statement_timeout`` of every connection (enforced by the server).
+    db_pool_timeout_s : float
+        Longest wait for a free connection of the pool.
+    storage_retry_max_s : float
+        Longest pause between two attempts to store queued samples and job states while the
+        database is unavailable (the pause doubles from ``history_flush_s`` up to this).
+    final_state_wait_s : float
+        How long a finished job waits for its final state to be stored before it publishes that
+        state from memory (the store keeps retrying; the machine is free either way).
+    shutdown_flush_s : float
+        At shutdown, how long the server keeps trying to store what is queued; what is left is
+        written at the next start (``recover``).
+    allowed_hosts : tuple of str
+        ``Host`` header names the server answers (400 otherwise: DNS rebinding). Empty (the
+        default): the loopback names, Starlette's ``testserver`` and ``host`` itself; any host
+        when ``host`` is a wildcard address (0.0.0.0, ::). ``"*"`` accepts every name.
+    allowed_origins : tuple of str
+        Origins (``https://cam.example:8443``) besides the server's own whose pages may send
+        state-changing requests; any other ``Origin`` gets 403 (cross-site requests).
+    retry_after_s : int
+        ``Retry-After`` of a 503 while the database is unavailable, s.
     """
 
     model_config = SettingsConfigDict(env_prefix="TWIN_", frozen=True, extra="forbid")
@@ -101,6 +128,17 @@ class TwinSettings(BaseSettings):
     max_stored_toolpaths: Annotated[int, Field(gt=0)] = 1000
     max_interpolation_cycles: Annotated[int, Field(gt=0)] = 500_000
     machine_file: Path = DEFAULT_MACHINE_FILE
+    # Storage faults (docs/robustness-recovery.md).
+    db_connect_timeout_s: Annotated[int, Field(ge=2, le=600)] = 5
+    db_statement_timeout_s: Annotated[float, Field(gt=0, le=3600)] = 30.0
+    db_pool_timeout_s: Annotated[float, Field(gt=0, le=600)] = 10.0
+    storage_retry_max_s: Annotated[float, Field(gt=0, le=600)] = 5.0
+    final_state_wait_s: Annotated[float, Field(ge=0, le=600)] = 5.0
+    shutdown_flush_s: Annotated[float, Field(ge=0, le=600)] = 10.0
+    # HTTP edge: Host and Origin checks, outage answers (docs/robustness-rest.md).
+    allowed_hosts: tuple[Annotated[str, Field(min_length=1, max_length=255)], ...] = ()
+    allowed_origins: tuple[Annotated[str, Field(pattern=ORIGIN_PATTERN)], ...] = ()
+    retry_after_s: Annotated[int, Field(ge=1, le=3600)] = 2
 
     @classmethod
     def settings_customise_sources(

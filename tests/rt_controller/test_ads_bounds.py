@@ -326,7 +326,10 @@ def test_exposure_policy() -> None:
         AdsServerConfig(bind_host="0.0.0.0")
     assert AdsServerConfig(bind_host="0.0.0.0", allow_any_host=True).open_to_any_host
     assert not AdsServerConfig(bind_host="0.0.0.0", allowed_hosts=("10.0.0.6",)).open_to_any_host
-    files = {"machine_file": ROOT / "machines/well_damped_ac_head.toml", "plant_file": "p.toml"}
+    files = {
+        "machine_file": ROOT / "machines/well_damped_ac_head.toml",
+        "plant_file": ROOT / "plants/mismatch.toml",
+    }
     with pytest.raises(ValidationError, match="allow_any_host"):
         RtSettings(bind_host="0.0.0.0", **files)  # type: ignore[arg-type]
     assert RtSettings(bind_host="0.0.0.0", allow_any_host=True, **files).allow_any_host  # type: ignore[arg-type]

@@ -203,3 +203,43 @@ def test_control_commands_are_acted_on_once_per_sequence(rig: LoopRig) -> None:
     rig.client.control(ControlCommand.NONE)
     rig.run(1)
     assert rig.client.status()["eState"] == TwinState.RUNNING
+
+
+def test_reset_after_a_watchdog_hold_empties_the_ring(rig: LoopRig) -> None:
+    # The twin died mid-run: the watchdog held the axes with 1700 records still queued.
+    records = smooth_circle_records(rig.machine, 2000, stop_at_end=False, last=False)
+    start(rig, records, Params(watchdog_s=0.2))
+    rig.run(300)
+    rig.run(500, beat=False, read_every=0)
+    status = rig.client.status()
+    assert status["eState"] == TwinState.HOLDING and status["nCmdFill"] > 1000
+    rig.client.control(ControlCommand.RESET)
+    rig.run(1)
+    status = rig.client.status()
+    assert status["eState"] == TwinState.IDLE
+    assert status["nCmdFill"] == 0 and rig.client.read_index == rig.client.written
+    # The next run starts from its own first record.
+    again = smooth_circle_records(rig.machine, 300, centre_m=(0.01, 0.0, 0.0))
+    start(rig, again)
+    rig.run(320)
+    status = rig.client.status()
+    assert status["eState"] == TwinState.DONE and status["nJobCycle"] == 300
+    assert status["nLastError"] == 0
+
+
+def test_reset_during_a_controlled_stop_waits_for_rest(rig: LoopRig) -> None:
+    records = smooth_circle_records(rig.machine, 1000, stop_at_end=False, last=False)
+    start(rig, records)
+    rig.run(200)
+    rig.client.control(ControlCommand.HOLD)
+    rig.run(1)
+    assert rig.loop._stop.active  # braking from full feed
+    rig.client.control(ControlCommand.RESET)
+    rig.run(1)
+    status = rig.client.status()
+    assert status["eState"] == TwinState.HOLDING  # the axes brake to rest first
+    rig.run(300)
+    status = rig.client.status()
+    assert status["eState"] == TwinState.IDLE and status["nCmdFill"] == 0
+    assert status["nFlags"] == 0 and status["nLastError"] == 0
+    assert not rig.loop._stop.active  # IDLE only once the axes are at rest

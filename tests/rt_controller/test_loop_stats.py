@@ -10,7 +10,7 @@ import sys
 import pytest
 from rt_loop_helpers import LoopRig, Params, smooth_circle_records
 
-from rt_controller.loop import N_LATENESS_BINS, LatenessWindow, lateness_bin
+from rt_controller.lateness import N_LATENESS_BINS, LatenessWindow, lateness_bin
 from shared.ads_contract import ControlCommand, TwinState
 from shared.machine import Machine, PlantSpec
 

@@ -96,7 +96,7 @@ def test_token_generated_beyond_loopback(
     token_file = tmp_path / "api-token"
     with make_client(tmp_path, host="0.0.0.0", token_file=token_file) as c:
         token = token_file.read_text().strip()
-        assert token in capsys.readouterr().err
+        assert token not in capsys.readouterr().err  # the log names the file only
         assert upload(c).status_code == 401
         assert upload(c, {"authorization": f"Bearer {token}"}).status_code == 201
     # The same token on the next start, and no new message.

@@ -109,7 +109,7 @@ def test_format_selector_and_tolerance(client: TestClient) -> None:
             CIRCLE_JSON.replace('"feed_mm_per_s": 50.0', '"feed_mm_per_s": -1'),
             "application/json",
             "feed_mm_per_s",
-            "greater than 0",
+            "greater than or equal to 0.001",
         ),
         (CIRCLE_JSON.replace("[20.0, 20.0, 0.0]", "[20.0, 20.0]", 1), None, "tip_mm.1.2", None),
         ('{"name": "x"', "application/json", None, "Invalid JSON"),

@@ -89,7 +89,7 @@ def test_document_round_trip_is_exact_to_1e_9() -> None:
     [
         ("tip_mm.3", [1, 2], "tip_mm.3.2", "Field required"),
         ("tip_mm.1.0", "5", "tip_mm.1.0", "valid number"),
-        ("feed_mm_per_s", 0, "feed_mm_per_s", "greater than 0"),
+        ("feed_mm_per_s", 0, "feed_mm_per_s", "greater than or equal to 0.001"),
         ("feed_mm_per_s", "-", "feed_mm_per_s", "Field required"),
         ("feed", 50, "feed", "unknown field"),
         ("degree", 0, "degree", "greater than or equal to 1"),

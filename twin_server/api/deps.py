@@ -1,4 +1,5 @@
-"""Dependencies of the endpoints as ``Annotated`` aliases, and the size-limited upload reader."""
+"""Dependencies and parameters of the endpoints as ``Annotated`` aliases (ids by pattern, numbers
+within the database's integer), the size-limited upload reader and the write-access check."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Query, Request
 from starlette.datastructures import UploadFile
 from starlette.types import Message
 
@@ -15,6 +16,7 @@ from shared.machine import Machine
 from twin_server.planning import PlanService
 from twin_server.repositories.toolpaths import ToolpathRepository
 from twin_server.services.errors import (
+    FieldError,
     PayloadTooLargeError,
     UnauthorizedError,
     UnsupportedMediaTypeError,
@@ -23,11 +25,47 @@ from twin_server.services.jobs import JobService
 from twin_server.services.machines import MachineRegistry
 from twin_server.services.models import ImproveService, ModelService
 from twin_server.services.toolpaths import ToolpathService
-from twin_server.settings import TwinSettings
+from twin_server.settings import ID_PATTERN, TwinSettings
 from twin_server.toolpath.nurbs import ToolpathError
 
 UPLOAD_FIELD = "file"
 TEXT_TYPES = ("application/json", "text/plain", "")
+DB_INT_MAX = 2**31 - 1
+"""Largest value of the database's ``INTEGER`` columns (model versions, cycle indices)."""
+
+
+def _id_path(what: str) -> Any:
+    return Path(pattern=ID_PATTERN, description=f"{what} id", examples=["0123abcd"])
+
+
+ToolpathIdPath = Annotated[str, _id_path("Toolpath")]
+PlanIdPath = Annotated[str, _id_path("Plan")]
+JobIdPath = Annotated[str, _id_path("Job")]
+MachineIdPath = Annotated[str, _id_path("Machine")]
+SessionIdPath = Annotated[str, _id_path("Improve session")]
+VersionPath = Annotated[int, Path(ge=0, le=DB_INT_MAX, description="Model version (0: the file)")]
+FromCycleQuery = Annotated[
+    int, Query(alias="from", ge=0, le=DB_INT_MAX, description="First cycle (inclusive)")
+]
+ToCycleQuery = Annotated[
+    int | None,
+    Query(alias="to", ge=0, le=DB_INT_MAX, description="End cycle (exclusive), >= from"),
+]
+
+
+def cycle_range(from_cycle: int, to_cycle: int | None, default_span: int) -> tuple[int, int]:
+    """``(from, to)`` of a cycle query; ``to`` defaults to ``from + default_span``.
+
+    Raises :class:`FieldError` (``query.to``) when ``to`` comes before ``from``.
+    """
+    if to_cycle is None:
+        return from_cycle, from_cycle + default_span
+    if to_cycle < from_cycle:
+        raise FieldError(
+            f"query.to: {to_cycle} comes before from = {from_cycle} (to is exclusive, >= from)",
+            where="query.to",
+        )
+    return from_cycle, to_cycle
 
 
 def app_state(name: str) -> Callable[[Request], Any]:
@@ -105,7 +143,8 @@ async def read_upload(request: Request, settings: SettingsDep) -> Upload:
     """The request body as text, at most ``max_upload_bytes`` (else 413).
 
     Reads ``application/json``, ``text/plain`` (any ``text/*``) and ``multipart/form-data`` with
-    the program in the field ``file``; the text must be UTF-8 (a BOM is dropped).
+    the program in the field ``file``; the text must be UTF-8 (a BOM is dropped) without NUL
+    characters.
     """
     body = await _read_body(request, settings.max_upload_bytes)
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -121,6 +160,10 @@ async def read_upload(request: Request, settings: SettingsDep) -> Upload:
         text = body.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise ToolpathError(f"the upload is not UTF-8 text (byte {exc.start})") from None
+    nul = text.find("\x00")
+    if nul >= 0:
+        where = f"line {text.count(chr(10), 0, nul) + 1}"
+        raise ToolpathError(f"{where}: NUL character in the upload", where=where)
     return Upload(text=text, content_type=content_type, filename=filename)
 
 
@@ -128,14 +171,18 @@ UploadDep = Annotated[Upload, Depends(read_upload)]
 
 
 def require_write_access(request: Request) -> None:
-    """State-changing requests need ``Authorization: Bearer <token>`` once the server binds
-    beyond loopback (or whenever a token is configured); reading stays open."""
+    """State-changing and costly requests (every POST) need ``Authorization: Bearer <token>``
+    once the server binds beyond loopback (or whenever a token is configured); reading stays
+    open."""
     token: str | None = request.app.state.api_token
     if token is None:
         return
     header = request.headers.get("authorization", "")
     scheme, _, value = header.partition(" ")
-    if scheme.lower() != "bearer" or not hmac.compare_digest(value.strip(), token):
+    # The header's own bytes (Starlette decodes latin-1): compare_digest refuses str with
+    # characters beyond ASCII (TypeError).
+    given = value.strip().encode("latin-1")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(given, token.encode("utf-8")):
         raise UnauthorizedError(
             "this request changes state: send 'Authorization: Bearer <token>' "
             "(setting TWIN_API_TOKEN; generated and printed at first start when unset)"

@@ -3,12 +3,21 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field, Strict
 
+from twin_server.settings import ID_PATTERN
 from twin_server.toolpath.loader import ToolpathFormat
 from twin_server.toolpath.schema import FitDocument, SummaryDocument, ToolpathDocument
+
+ResourceId = Annotated[str, Field(pattern=ID_PATTERN, examples=["0123abcd"])]
+"""An id in a request body: a machine's, or one the API handed out (toolpath, plan, job)."""
+# Numbers and flags of JSON bodies are strict: ``false`` is no gain, ``"true"`` no flag.
+Flag = Annotated[bool, Strict()]
+KCe = Annotated[
+    float | None, Strict(), Field(ge=0, le=100, description="Online feedback gain K_ce")
+]
 
 
 class ToolpathItem(BaseModel):

@@ -21,8 +21,22 @@ class SchemaError(ContourTwinError, RuntimeError):
     """The database schema is missing or behind the code's migrations."""
 
 
-def make_engine(url: str) -> Engine:
-    """An engine for ``url``; SQLite gets WAL, foreign keys and a busy timeout."""
+def make_engine(
+    url: str,
+    *,
+    connect_timeout_s: int = 5,
+    statement_timeout_s: float = 30.0,
+    pool_timeout_s: float = 10.0,
+) -> Engine:
+    """An engine for ``url``; SQLite gets WAL, foreign keys and a busy timeout.
+
+    On PostgreSQL every connection has a connect timeout (psycopg ``connect_timeout``, whole
+    seconds, at least 2 as libpq requires) and a server-side ``statement_timeout``, and taking a
+    connection from the pool waits at most ``pool_timeout_s``: a database that stops answering
+    makes calls fail instead of hanging, except a statement already sent to a server whose
+    processes are stopped, which returns when they resume (the server's timers are stopped too).
+    Nothing on the streaming path waits on the database (docs/robustness-recovery.md).
+    """
     parsed = make_url(url)
     kwargs: dict[str, Any] = {"future": True}
     if parsed.get_backend_name() == "sqlite":
@@ -31,6 +45,12 @@ def make_engine(url: str) -> Engine:
             Path(parsed.database).parent.mkdir(parents=True, exist_ok=True)
     else:
         kwargs["pool_pre_ping"] = True
+        kwargs["pool_timeout"] = pool_timeout_s
+        if parsed.get_backend_name() == "postgresql":
+            kwargs["connect_args"] = {
+                "connect_timeout": max(2, connect_timeout_s),
+                "options": f"-c statement_timeout={round(statement_timeout_s * 1000)}",
+            }
     engine = create_engine(url, **kwargs)
     if parsed.get_backend_name() == "sqlite":
 

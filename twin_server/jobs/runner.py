@@ -4,6 +4,12 @@ The protocol (docs/ads-interface.md): write records, then ``nCmdWriteIndex``; ne
 the ring's capacity ahead of ``nCmdReadIndex``; START once the ring is primed; read samples from
 ``nSampleWriteIndex`` on and acknowledge them; change ``nHeartbeat`` every poll; the run ends
 when the state is DONE and every sample has arrived. Cancelling issues STOP (a controlled stop).
+
+Nothing here touches storage: the callbacks must only queue what they receive (the controller's
+watchdog holds the axes if a poll is late). A controller left in HOLDING, DONE or FAULT by an
+earlier run is RESET first, which also empties its command ring; the figures of the result
+(overruns, underruns, samples lost) are this run's: the status counters at the end minus those
+at START.
 """
 
 from __future__ import annotations
@@ -11,7 +17,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,8 +30,10 @@ from shared.ads_contract import (
     TwinState,
 )
 from shared.errors import ContourTwinError
+from shared.feedback import DU_MAX_PAPER
 from twin_server.controller.link import ControllerLink, LinkError
 
+T = TypeVar("T")
 RecordSource = Callable[[int, int], NDArray[Any]]
 """``records(start, stop)`` -> COMMAND_DTYPE records of run cycles start .. stop - 1."""
 
@@ -56,10 +64,12 @@ class StreamOptions:
     start_timeout_s, link_timeout_s : float
         How long to wait for START to be acknowledged; how long the link may fail before the
         run is declared lost.
+    reset_timeout_s : float
+        How long a RESET may take to reach IDLE (the axes of an interrupted run brake first).
     """
 
     k_ce: float = 0.0
-    du_max: tuple[float, ...] = (2e-5, 2e-5, 2e-5, 0.02, 0.02)
+    du_max: tuple[float, ...] = DU_MAX_PAPER
     feedback: bool = False
     watchdog_s: float = 1.0
     fill_target_cycles: int = 1500
@@ -67,11 +77,12 @@ class StreamOptions:
     poll_s: float = 0.02
     start_timeout_s: float = 2.0
     link_timeout_s: float = 0.3
+    reset_timeout_s: float = 10.0
 
 
 @dataclass
 class StreamResult:
-    """What came back from the run."""
+    """What came back from the run; the counters are this run's (end minus START)."""
 
     cycles_sent: int = 0
     cycles_received: int = 0
@@ -102,6 +113,50 @@ def _wait_ack(link: ControllerLink, seq: int, timeout_s: float) -> Any:
         time.sleep(0.005)
 
 
+def _retrying(call: Callable[[], T], timeout_s: float) -> T:
+    """``call()``, repeated on :class:`LinkError` for up to ``timeout_s`` (for idempotent steps
+    before START: an ADS request can time out on a loaded host without the link being lost)."""
+    t0 = time.monotonic()
+    while True:
+        try:
+            return call()
+        except LinkError:
+            if time.monotonic() - t0 > timeout_s:
+                raise
+            time.sleep(0.01)
+
+
+def _wait_idle(link: ControllerLink, timeout_s: float) -> Any:
+    """The status once the controller is IDLE (after a RESET its axes may still be braking)."""
+    t0 = time.monotonic()
+    while True:
+        status = link.read_status()
+        if int(status["eState"]) == TwinState.IDLE:
+            return status
+        if time.monotonic() - t0 > timeout_s:
+            state = TwinState(int(status["eState"])).name
+            raise RunError(f"controller did not reach IDLE within {timeout_s} s ({state})")
+        time.sleep(0.01)
+
+
+def _empty_ring(link: ControllerLink, options: StreamOptions) -> int:
+    """Make sure no record of an earlier run is queued; returns nCmdReadIndex.
+
+    RESET empties the ring (docs/ads-interface.md); a target that predates that rule still
+    empties it on STOP, which every target implements, so one STOP is tried before giving up.
+    """
+    read_index = link.read_u64("GVL_Twin.nCmdReadIndex")
+    written = link.read_u64("GVL_Twin.nCmdWriteIndex")
+    if written != read_index:
+        _wait_ack(link, link.control(ControlCommand.STOP), options.start_timeout_s)
+        _wait_idle(link, options.reset_timeout_s)
+        read_index = link.read_u64("GVL_Twin.nCmdReadIndex")
+        written = link.read_u64("GVL_Twin.nCmdWriteIndex")
+    if written != read_index:
+        raise RunError(f"command ring not empty ({written - read_index} records) while IDLE")
+    return read_index
+
+
 def stream_run(
     link: ControllerLink,
     records: RecordSource,
@@ -113,31 +168,37 @@ def stream_run(
     on_progress: Callable[[int, int], None] | None = None,
     on_running: Callable[[], None] | None = None,
     on_sample_base: Callable[[int], None] | None = None,
+    result: StreamResult | None = None,
 ) -> StreamResult:
     """Run ``n_cycles`` records through the controller behind ``link`` (open).
 
     ``on_samples(first_cycle, records)`` receives every block of samples in order;
     ``on_sample_base(index)`` the controller's sample index of run cycle 0, before START. Raises
     :class:`RunCancelledError` after a requested stop, :class:`RunError` on faults or a lost link;
-    in both cases every sample received until then has been passed to ``on_samples``.
+    in both cases every sample received until then has been passed to ``on_samples``, and
+    ``result`` (when given; filled as the run goes) holds the run's figures so far.
     """
     if n_cycles <= 0:
         raise RunError("nothing to run: the plan has no cycles")
-    result = StreamResult()
+    result = StreamResult() if result is None else result
     status = link.read_status()
     state = int(status["eState"])
     if state in (TwinState.DONE, TwinState.HOLDING, TwinState.FAULT):
-        status = _wait_ack(link, link.control(ControlCommand.RESET), options.start_timeout_s)
+        _wait_ack(link, link.control(ControlCommand.RESET), options.start_timeout_s)
+        status = _wait_idle(link, options.reset_timeout_s)
         state = int(status["eState"])
     if state != TwinState.IDLE:
         raise RunError(f"controller is busy (state {TwinState(state).name})")
-    link.write_params(options.k_ce, options.du_max, options.watchdog_s, options.feedback)
-    cmd_base = link.read_u64("GVL_Twin.nCmdReadIndex")
-    written_index = link.read_u64("GVL_Twin.nCmdWriteIndex")
-    if written_index != cmd_base:
-        raise RunError(f"command ring not empty ({written_index - cmd_base} records) while IDLE")
-    sample_cursor = link.read_u64("GVL_Twin.nSampleWriteIndex")
-    link.ack_samples(sample_cursor)
+    patience = options.start_timeout_s
+    _retrying(
+        lambda: link.write_params(
+            options.k_ce, options.du_max, options.watchdog_s, options.feedback
+        ),
+        patience,
+    )
+    cmd_base = _empty_ring(link, options)
+    sample_cursor = _retrying(lambda: link.read_u64("GVL_Twin.nSampleWriteIndex"), patience)
+    _retrying(lambda: link.ack_samples(sample_cursor), patience)
     if on_sample_base:
         on_sample_base(sample_cursor)
     sent = 0
@@ -153,12 +214,16 @@ def stream_run(
             sent += k
             room -= k
 
-    feed(cmd_base)
+    _retrying(lambda: feed(cmd_base), patience)  # feed() resumes after the last block written
     t_start = time.monotonic()
     seq = link.control(ControlCommand.START)
     status = _wait_ack(link, seq, options.start_timeout_s)
     if int(status["eState"]) != TwinState.RUNNING and int(status["nJobCycle"]) == 0:
         raise RunError(f"START refused: {error_text(status)}")
+    # The counters are the controller's since start-up: this run's figures are differences.
+    overruns0 = int(status["nOverruns"])
+    underruns0 = int(status["nUnderruns"])
+    lost0 = int(status["nSamplesLost"])
     if on_running:
         on_running()
     expected_cycle = 0
@@ -207,9 +272,9 @@ def stream_run(
             time.sleep(options.poll_s / 2)
             continue
         state = int(status["eState"])
-        result.overruns = int(status["nOverruns"])
-        result.underruns = int(status["nUnderruns"])
-        result.samples_lost = int(status["nSamplesLost"])
+        result.overruns = int(status["nOverruns"]) - overruns0
+        result.underruns = int(status["nUnderruns"]) - underruns0
+        result.samples_lost = int(status["nSamplesLost"]) - lost0
         result.flags = int(status["nFlags"])
         if on_progress:
             on_progress(result.cycles_received, n_cycles)

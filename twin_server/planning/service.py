@@ -30,6 +30,7 @@ from twin_server.planning.builder import TORQUE_FIELD, LearnedOffset, Plan, buil
 from twin_server.planning.recipe import PlanRecipe
 from twin_server.repositories.toolpaths import ToolpathRepository
 from twin_server.services.errors import ConflictError, NotFoundError
+from twin_server.services.interpolation import check_cycles
 from twin_server.services.machines import MachineRegistry
 from twin_server.simulation import RunMetrics
 from twin_server.toolpath.model import Toolpath
@@ -151,6 +152,16 @@ class PlanService:
     def toolpaths(self) -> ToolpathLoader:
         return self._toolpaths
 
+    def check_toolpath(self, toolpath_id: str, machine_id: str) -> Toolpath:
+        """The toolpath ``toolpath_id`` if the machine can plan it: :class:`NotFoundError` for an
+        unknown toolpath or machine, :class:`LimitExceededError` when it needs more than
+        ``max_cycles`` cycles (checked before anything is interpolated)."""
+        toolpath = self._toolpaths.toolpath(toolpath_id)
+        model = self._registry.get(machine_id).current_model
+        if self._max_cycles is not None:
+            check_cycles(toolpath, model, self._max_cycles)
+        return toolpath
+
     def create(
         self,
         toolpath_id: str,
@@ -162,8 +173,12 @@ class PlanService:
         background: bool = True,
     ) -> str:
         """Insert a queued plan of ``recipe`` with the machine's current model and build it (in a
-        thread unless ``background`` is False); returns its id."""
-        toolpath = self._toolpaths.toolpath(toolpath_id)  # 404 before anything is stored
+        thread unless ``background`` is False); returns its id.
+
+        Raises :class:`NotFoundError` (toolpath, machine) and :class:`LimitExceededError` (the
+        toolpath needs more than ``max_cycles`` cycles) before anything is stored.
+        """
+        toolpath = self.check_toolpath(toolpath_id, machine_id)  # before anything is stored
         entry = self._registry.get(machine_id)
         model, version_id = entry.current_model, entry.model_version_id
         plan_id = uuid.uuid4().hex

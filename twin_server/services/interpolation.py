@@ -6,14 +6,41 @@
 from __future__ import annotations
 
 import io
+import math
 
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.machine import Machine
 from twin_server.interpolation import Interpolation
 from twin_server.interpolation.toolpaths import interpolate_toolpath, options_for
+from twin_server.services.errors import LimitExceededError
+from twin_server.toolpath.model import Toolpath
 
-__all__ = ["interpolate_toolpath", "interpolation_arrays", "interpolation_npz", "options_for"]
+__all__ = [
+    "check_cycles",
+    "interpolate_toolpath",
+    "interpolation_arrays",
+    "interpolation_npz",
+    "options_for",
+]
+
+
+def check_cycles(
+    toolpath: Toolpath, machine: Machine, max_cycles: int, *, feed_override: float = 1.0
+) -> int:
+    """The fewest cycles ``toolpath`` can take on ``machine`` (its length at the programmed feed,
+    no acceleration phases); raises :class:`LimitExceededError` beyond ``max_cycles``, before
+    anything is interpolated."""
+    speed = toolpath.path.feed_m_per_s * feed_override
+    cycles = toolpath.length_m / speed / machine.cycle_time_s if speed > 0 else math.inf
+    if not cycles <= max_cycles:
+        raise LimitExceededError(
+            f"the toolpath needs at least {cycles:.6g} cycles ({toolpath.length_m * 1e3:.6g} mm at "
+            f"{speed * 1e3:.6g} mm/s), more than the limit of {max_cycles} "
+            "(setting TWIN_MAX_INTERPOLATION_CYCLES)"
+        )
+    return int(cycles)
 
 
 def interpolation_arrays(result: Interpolation) -> dict[str, NDArray[np.float64]]:

@@ -1,9 +1,13 @@
 """Plans and jobs: planning in the background, streaming a plan through a controller, the
 persisted state machine, machining history and the final report.
 
-Job states: queued -> planning -> streaming -> running -> done | failed | cancelled. A job that
-was not finished when the server stopped is marked failed at the next start; every sample it had
-received is kept.
+Job states: queued -> planning -> streaming -> running -> done | failed | cancelled. A job lives
+in memory (:class:`LiveJob`) from its creation until its final state is stored; the job thread
+only touches that memory while the controller runs, and one storage thread writes the queued
+samples and row updates with retries (backoff) while the database is unavailable. The report is
+computed from the samples the job received, so a database outage at any moment costs no report
+and no sample (within ``max_pending_cycles``). A job that was not finished when the server
+stopped is finalised at the next start from what was stored (``recover``).
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ import logging
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
@@ -24,12 +28,18 @@ from sqlalchemy.orm import Session
 from shared.ads_contract import COMMAND_DTYPE, SAMPLE_CAPACITY, SAMPLE_DTYPE
 from shared.command_limits import CommandLimitError, LimitUsage, limit_usage
 from shared.errors import ContourTwinError
+from shared.feedback import DU_MAX_PAPER
 from shared.units import MRAD_PER_RAD, UM_PER_M
-from twin_server.cases import DU_MAX_PAPER
 from twin_server.controller.link import ControllerLink
 from twin_server.db.models import JobRow
-from twin_server.history import BlockStore, HistoryWriter
-from twin_server.jobs.runner import RunCancelledError, RunError, StreamOptions, stream_run
+from twin_server.history import BlockStore, HistoryWriter, block_gaps
+from twin_server.jobs.runner import (
+    RunCancelledError,
+    RunError,
+    StreamOptions,
+    StreamResult,
+    stream_run,
+)
 from twin_server.planning import CompensationMode, Plan, PlanRecipe, PlanService
 from twin_server.services.errors import ConflictError, NotFoundError
 from twin_server.services.machines import MachineRegistry
@@ -39,11 +49,19 @@ log = logging.getLogger(__name__)
 
 TERMINAL_STATES = ("done", "failed", "cancelled")
 PROGRESS_WRITE_S = 0.5
-FINAL_FLUSH_TIMEOUT_S = 30.0
+RETRY_MIN_S = 0.5
+"""First pause after a failed write (then doubled up to ``storage_retry_max_s``)."""
 DEFAULT_K_CE = 0.25
 STREAM_ADS_TIMEOUT_MS = 200
 """ADS timeout of the streaming link: local round trips take < 1 ms, and a dead controller must
 fail its job within a second (the runner gives up after StreamOptions.link_timeout_s)."""
+RECOVERED_ERROR = "the twin server stopped during the job; samples received until then are kept"
+ROW_FIELDS = (
+    "id", "machine_id", "toolpath_id", "plan_id", "mode", "k_ce", "model_version_id", "state",
+    "progress_pct", "cycles_planned", "cycles_received", "gaps", "report", "error",
+    "created_at", "started_at", "finished_at",
+)  # fmt: skip
+"""The columns of a job's document (``sample_base_index`` is stored but not shown)."""
 
 
 def _now() -> datetime:
@@ -79,6 +97,101 @@ def limit_refusal(plan_id: str, usage: dict[str, Any]) -> str:
     )
 
 
+@dataclass(eq=False)
+class LiveJob:
+    """A job of this process until its final state is stored.
+
+    ``values`` are the row's columns as the API shows them; ``phase`` is where the job thread is
+    (queued, planning, streaming, finishing, final); ``blocks`` are the sample blocks received,
+    in order (the report's input, shared with the write-behind queue, not copied).
+    """
+
+    job_id: str
+    req: JobRequest
+    values: dict[str, Any]
+    cancel: threading.Event = field(default_factory=threading.Event)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    phase: str = "queued"
+    blocks: list[NDArray[Any]] = field(default_factory=list)
+    received: int = 0
+    final_values: dict[str, Any] | None = None
+    """The final state, shown once stored or once ``final_state_wait_s`` has passed."""
+    published: bool = False
+    stored: threading.Event = field(default_factory=threading.Event)
+
+    def document(self) -> dict[str, Any]:
+        with self.lock:
+            values = dict(self.values)
+            if self.published and self.final_values is not None:
+                values.update(self.final_values)
+        return job_document(values)
+
+
+def job_document(values: dict[str, Any]) -> dict[str, Any]:
+    """A job as the API shows it, from its column values."""
+    doc = {name: values.get(name) for name in ROW_FIELDS}
+    for name in ("created_at", "started_at", "finished_at"):
+        doc[name] = _iso(doc[name])
+    return doc
+
+
+class JobRowWriter:
+    """Row updates of jobs, queued by job threads and written by the storage thread.
+
+    The latest values of each job are kept (coalesced: a progress update replaces the last);
+    a job's final values are written only once none of its samples wait in the history writer,
+    so a stored final state always comes with all the samples the job received. Thread-safe;
+    :meth:`put` never waits on the database.
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        self._engine = engine
+        self._lock = threading.Lock()
+        self._pending: dict[str, dict[str, Any]] = {}
+        self._version: dict[str, int] = {}
+        self._final: set[str] = set()
+        self.last_error: str | None = None
+
+    def put(self, job_id: str, values: dict[str, Any], *, final: bool = False) -> None:
+        with self._lock:
+            self._pending.setdefault(job_id, {}).update(values)
+            self._version[job_id] = self._version.get(job_id, 0) + 1
+            if final:
+                self._final.add(job_id)
+
+    @property
+    def pending(self) -> int:
+        """Jobs with values not yet written."""
+        with self._lock:
+            return len(self._pending)
+
+    def flush(self, samples_pending: Any) -> list[str]:
+        """Write the queued values in one transaction; returns the jobs whose final values were
+        written. ``samples_pending(job_id)`` tells whether a job's samples are still queued.
+        Raises what the database raises (everything stays queued then)."""
+        with self._lock:
+            batch = {
+                job_id: (self._version[job_id], dict(values), job_id in self._final)
+                for job_id, values in self._pending.items()
+                if job_id not in self._final or not samples_pending(job_id)
+            }
+        if not batch:
+            return []
+        with Session(self._engine) as s, s.begin():
+            for job_id, (_, values, _) in batch.items():
+                s.execute(update(JobRow).where(JobRow.id == job_id).values(**values))
+        finals = []
+        with self._lock:
+            for job_id, (version, _, final) in batch.items():
+                if self._version.get(job_id) != version:
+                    continue  # newer values arrived meanwhile: written next time
+                del self._pending[job_id], self._version[job_id]
+                if final:
+                    self._final.discard(job_id)
+                    finals.append(job_id)
+        return finals
+
+
 class JobService:
     """Jobs on the configured machines; one active job per machine."""
 
@@ -93,44 +206,103 @@ class JobService:
         watchdog_s: float,
         ads_timeout_ms: int,
         flush_s: float,
+        retry_max_s: float = 5.0,
+        final_state_wait_s: float = 5.0,
+        shutdown_flush_s: float = 10.0,
     ) -> None:
         self._engine = engine
         self._registry = registry
         self._plans = plans
         self._samples = samples
         self._writer = writer
+        self._rows = JobRowWriter(engine)
         self._watchdog_s = watchdog_s
         self._timeout_ms = ads_timeout_ms
-        self._cancel: dict[str, threading.Event] = {}
-        self._threads: dict[str, threading.Thread] = {}
         self._flush_s = flush_s
-        self._flusher_stop = threading.Event()
-        self._flusher = threading.Thread(target=self._flush_loop, daemon=True, name="history-flush")
+        self._retry_max_s = max(retry_max_s, flush_s)
+        self._final_wait_s = final_state_wait_s
+        self._shutdown_flush_s = shutdown_flush_s
+        self._lock = threading.Lock()
+        self._live: dict[str, LiveJob] = {}
+        self._threads: dict[str, threading.Thread] = {}
+        self._kick = threading.Event()
+        self._storage_stop = threading.Event()
+        self._storage_ok = True
+        self._storage = threading.Thread(target=self._storage_loop, daemon=True, name="job-store")
 
     # -- lifecycle
     def start(self) -> None:
         self.recover()
-        self._flusher.start()
+        self._storage.start()
 
     def stop(self) -> None:
-        for ev in self._cancel.values():
-            ev.set()
+        with self._lock:
+            live = list(self._live.values())
+        for job in live:
+            job.cancel.set()
         for t in list(self._threads.values()):
             t.join(timeout=10)
-        self._flusher_stop.set()
-        if self._flusher.is_alive():
-            self._flusher.join(timeout=5)
-        self._writer.flush()
+        self._storage_stop.set()
+        self._kick.set()
+        if self._storage.is_alive():
+            self._storage.join(timeout=self._shutdown_flush_s + 1.0)
+        if self._writer.pending_cycles or self._rows.pending:
+            log.warning(
+                "stopping with %d samples and %d job states not stored: the next start "
+                "finalises those jobs from what was stored",
+                self._writer.pending_cycles,
+                self._rows.pending,
+            )
 
-    def _flush_loop(self) -> None:
-        while not self._flusher_stop.wait(self._flush_s):
-            self._writer.flush()
+    def _storage_loop(self) -> None:
+        """Store queued samples, then job rows; back off while the database is unavailable."""
+        delay = self._flush_s
+        deadline: float | None = None
+        while True:
+            self._kick.wait(delay)
+            self._kick.clear()
+            ok = self._store_once()
+            if self._storage_stop.is_set():
+                if deadline is None:
+                    deadline = time.monotonic() + self._shutdown_flush_s
+                idle = not self._writer.pending_cycles and not self._rows.pending
+                if (ok and idle) or time.monotonic() > deadline:
+                    return
+            delay = self._flush_s if ok else min(max(2.0 * delay, RETRY_MIN_S), self._retry_max_s)
+
+    def _store_once(self) -> bool:
+        self._writer.flush()
+        ok = self._writer.last_error is None
+        try:
+            finals = self._rows.flush(self._writer.has_pending)
+            self._rows.last_error = None
+        except Exception as exc:  # the database may be down: everything stays queued
+            self._rows.last_error = f"{type(exc).__name__}: {exc}"
+            finals = []
+            ok = False
+        for job_id in finals:
+            with self._lock:
+                job = self._live.pop(job_id, None)
+            if job is not None:
+                job.stored.set()
+        if ok != self._storage_ok:
+            if ok:
+                log.warning("history store available again; queued writes stored")
+            else:
+                log.warning(
+                    "history store unavailable, writes queued and retried: %s",
+                    self._writer.last_error or self._rows.last_error,
+                )
+            self._storage_ok = ok
+        return ok
 
     def recover(self) -> None:
-        """Jobs left unfinished by a previous server process: failed, with what they received.
+        """Jobs left unfinished by a previous server process: finalised with what they received.
 
         Samples the old process had read but not yet stored are fetched again from the
         controller's sample ring when it still holds them (8 s), so nothing received is lost.
+        The report is computed from the stored samples; a job whose every planned cycle is
+        stored is done (its final state had not been stored), any other failed.
         """
         with Session(self._engine) as s:
             pending = s.scalars(select(JobRow).where(JobRow.state.not_in(TERMINAL_STATES))).all()
@@ -141,17 +313,41 @@ class JobService:
                     self._refetch_tail(job_id, machine_id, int(base))
                 except ContourTwinError as exc:
                     log.warning("job %s: could not fetch unstored samples: %s", job_id, exc)
+            self._finalise_stored(job_id, "failed", RECOVERED_ERROR)
+
+    def _finalise_stored(self, job_id: str, state: str, error: str) -> dict[str, Any]:
+        """Final state, counts, gaps and report of a job without a live job, from the database."""
+        with Session(self._engine) as s:
+            row = s.get(JobRow, job_id)
+            if row is None:
+                raise NotFoundError(f"no job {job_id!r}")
+            values = {name: getattr(row, name) for name in ROW_FIELDS}
+        planned = int(values["cycles_planned"] or 0)
+        received = self._samples.count(job_id)
+        gaps = self._samples.gaps(job_id, planned or None)
+        if state == "failed" and planned and received and not gaps:
+            state, error = "done", "final state written at the next start of the twin server"
+        report = None
+        if values["plan_id"] is not None and received:
+            try:
+                plan = self._plans.load(str(values["plan_id"]))
+                rec = self._samples.query(job_id, 0, plan.cycles)
+                mode = CompensationMode(values["mode"])
+                report = self._report(rec, plan, values["machine_id"], mode, values["k_ce"])
+            except Exception as exc:  # recovery finalises the job even without its report
+                error = f"{error}; report: {type(exc).__name__}: {exc}"
+        final = {
+            "state": state,
+            "error": error,
+            "cycles_received": received,
+            "gaps": [list(g) for g in gaps],
+            "report": report,
+            "finished_at": _now(),
+        }
         with Session(self._engine) as s, s.begin():
-            rows = s.scalars(select(JobRow).where(JobRow.state.not_in(TERMINAL_STATES))).all()
-            for row in rows:
-                received = self._samples.count(row.id)
-                row.cycles_received = received
-                row.gaps = [list(g) for g in self._samples.gaps(row.id, row.cycles_planned or None)]
-                row.state = "failed"
-                row.error = (
-                    "the twin server stopped during the job; samples received until then are kept"
-                )
-                row.finished_at = _now()
+            s.execute(update(JobRow).where(JobRow.id == job_id).values(**final))
+        values.update(final)
+        return job_document(values)
 
     def _refetch_tail(self, job_id: str, machine_id: str, base: int) -> None:
         """Store the samples of ``job_id`` still in the controller's ring after the last stored."""
@@ -196,47 +392,76 @@ class JobService:
                 raise CommandLimitError(limit_refusal(req.plan_id, usage))
             toolpath_id = info["toolpath_id"]
         else:
-            self._plans.toolpaths.toolpath(str(toolpath_id))  # 404 before anything is stored
+            self._plans.check_toolpath(str(toolpath_id), req.machine_id)  # 404 / 422 before storing
         k_ce = req.k_ce if req.mode.uses_feedback else None
         if req.mode.uses_feedback and k_ce is None:
             k_ce = DEFAULT_K_CE
         job_id = uuid.uuid4().hex
         if not self._registry.claim(req.machine_id, job_id):
             raise ConflictError(f"machine {req.machine_id} is busy with job {entry.active_job}")
+        values: dict[str, Any] = {
+            "id": job_id, "machine_id": req.machine_id, "toolpath_id": toolpath_id,
+            "plan_id": req.plan_id, "mode": req.mode.value, "k_ce": k_ce, "state": "queued",
+            "model_version_id": None, "progress_pct": 0.0, "cycles_planned": 0,
+            "cycles_received": 0, "gaps": [], "report": None, "error": None,
+            "created_at": _now(), "started_at": None, "finished_at": None,
+        }  # fmt: skip
         try:
             with Session(self._engine) as s, s.begin():
-                s.add(
-                    JobRow(
-                        id=job_id, machine_id=req.machine_id, toolpath_id=toolpath_id,
-                        plan_id=req.plan_id, mode=req.mode.value, k_ce=k_ce, state="queued",
-                        gaps=[],
-                    )
-                )  # fmt: skip
+                s.add(JobRow(**values))
         except Exception:
             self._registry.release(req.machine_id, job_id)
             raise
-        cancel = threading.Event()
-        self._cancel[job_id] = cancel
+        job = LiveJob(job_id, req, values)
+        with self._lock:
+            self._live[job_id] = job
         t = threading.Thread(
-            target=self._run,
-            args=(job_id, req, k_ce, cancel),
-            daemon=True,
-            name=f"job-{job_id[:8]}",
+            target=self._run, args=(job, k_ce), daemon=True, name=f"job-{job_id[:8]}"
         )
         self._threads[job_id] = t
         t.start()
-        return self.get(job_id)
+        return job.document()
 
     def cancel(self, job_id: str) -> dict[str, Any]:
-        info = self.get(job_id)
-        if info["state"] in TERMINAL_STATES:
-            raise ConflictError(f"job {job_id} is already {info['state']}")
-        ev = self._cancel.get(job_id)
-        if ev is not None:
-            ev.set()
-        return self.get(job_id)
+        """Cancel in any state: queued or planning at once (the machine never moved), streaming
+        by a controlled stop (STOP; the job ends cancelled once the axes are at rest). Works
+        while the database is down for jobs of this process (their rows follow)."""
+        with self._lock:
+            job = self._live.get(job_id)
+        if job is None:
+            info = self.get(job_id)
+            if info["state"] in TERMINAL_STATES:
+                raise ConflictError(f"job {job_id} is already {info['state']}")
+            # A row no live job owns (its server stopped and recovery has not run): close it.
+            return self._finalise_stored(job_id, "cancelled", "cancelled (no live job)")
+        with job.lock:
+            phase = job.phase
+            if phase in ("queued", "planning"):
+                job.phase = "final"
+        if phase in ("queued", "planning"):
+            job.cancel.set()
+            self._publish_final(
+                job,
+                {"state": "cancelled", "error": f"cancelled while {phase}", "finished_at": _now()},
+                wait=False,
+            )
+            self._registry.release(job.req.machine_id, job_id)
+            return job.document()
+        if phase == "streaming":
+            job.cancel.set()
+            return job.document()
+        doc = job.document()
+        if doc["state"] in TERMINAL_STATES:
+            raise ConflictError(f"job {job_id} is already {doc['state']}")
+        raise ConflictError(
+            f"job {job_id} has finished on the machine; its final state is being stored"
+        )
 
     def get(self, job_id: str) -> dict[str, Any]:
+        with self._lock:
+            job = self._live.get(job_id)
+        if job is not None:
+            return job.document()
         with Session(self._engine) as s:
             row = s.get(JobRow, job_id)
             if row is None:
@@ -246,29 +471,14 @@ class JobService:
     def list(self, limit: int = 200) -> list[dict[str, Any]]:
         with Session(self._engine) as s:
             rows = s.scalars(select(JobRow).order_by(JobRow.created_at.desc()).limit(limit)).all()
-            return [self._doc(r) for r in rows]
+            docs = [self._doc(r) for r in rows]
+        with self._lock:
+            live = dict(self._live)
+        return [live[d["id"]].document() if d["id"] in live else d for d in docs]
 
     @staticmethod
     def _doc(row: JobRow) -> dict[str, Any]:
-        return {
-            "id": row.id,
-            "machine_id": row.machine_id,
-            "toolpath_id": row.toolpath_id,
-            "plan_id": row.plan_id,
-            "mode": row.mode,
-            "k_ce": row.k_ce,
-            "model_version_id": row.model_version_id,
-            "state": row.state,
-            "progress_pct": row.progress_pct,
-            "cycles_planned": row.cycles_planned,
-            "cycles_received": row.cycles_received,
-            "gaps": row.gaps,
-            "report": row.report,
-            "error": row.error,
-            "created_at": _iso(row.created_at),
-            "started_at": _iso(row.started_at),
-            "finished_at": _iso(row.finished_at),
-        }
+        return job_document({name: getattr(row, name) for name in ROW_FIELDS})
 
     def samples(self, job_id: str, from_cycle: int, to_cycle: int | None) -> NDArray[Any]:
         self.get(job_id)
@@ -281,39 +491,50 @@ class JobService:
             t.join(timeout=timeout_s)
         return self.get(job_id)
 
-    # -- the job thread
-    def _set(self, job_id: str, **values: Any) -> None:
-        with Session(self._engine) as s, s.begin():
-            s.execute(update(JobRow).where(JobRow.id == job_id).values(**values))
+    # -- the job thread: memory only while the controller runs
+    def _update(self, job: LiveJob, **values: Any) -> None:
+        """New column values: shown at once, stored by the storage thread."""
+        shown = {k: v for k, v in values.items() if k in ROW_FIELDS}
+        with job.lock:
+            if job.phase == "final":
+                return  # cancelled meanwhile: the final values must stay the last
+            job.values.update(shown)
+            self._rows.put(job.job_id, values)
 
-    def _set_best_effort(self, job_id: str, **values: Any) -> None:
-        """Progress updates: a database outage must not stop the machine (samples are queued
-        meanwhile and the final state is written with retries)."""
-        try:
-            self._set(job_id, **values)
-        except Exception as exc:  # the database may be down: skip this update
-            log.info("job %s: progress not written (%s)", job_id, type(exc).__name__)
+    def _publish_final(self, job: LiveJob, final: dict[str, Any], *, wait: bool) -> None:
+        """Queue the final values; with ``wait``, show them once stored or after
+        ``final_state_wait_s`` (a reader who sees a final state finds its samples stored,
+        unless the database is down longer than that)."""
+        with job.lock:
+            job.final_values = final
+            job.published = not wait
+        self._rows.put(job.job_id, final, final=True)
+        self._kick.set()
+        if wait and not job.stored.wait(self._final_wait_s):
+            log.warning(
+                "job %s: final state %s not stored yet (%s); shown from memory, retried until "
+                "the database is back",
+                job.job_id,
+                final["state"],
+                self._writer.last_error or self._rows.last_error,
+            )
+        with job.lock:
+            job.published = True
 
-    def _set_retrying(self, job_id: str, timeout_s: float, **values: Any) -> None:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                self._set(job_id, **values)
-                return
-            except Exception:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.5)
-
-    def _run(
-        self, job_id: str, req: JobRequest, k_ce: float | None, cancel: threading.Event
-    ) -> None:
+    def _run(self, job: LiveJob, k_ce: float | None) -> None:
+        req = job.req
+        job_id = job.job_id
         entry = self._registry.get(req.machine_id)
         link: ControllerLink | None = None
         plan: Plan | None = None
-        received = [0]
+        result = StreamResult()
+        state, error = "done", None
         try:
-            self._set(job_id, state="planning")
+            with job.lock:
+                if job.phase != "queued":
+                    return  # cancelled while queued
+                job.phase = "planning"
+            self._update(job, state="planning")
             if req.plan_id is not None:
                 plan_id = req.plan_id
             else:
@@ -328,11 +549,14 @@ class JobService:
             if usage is not None and not usage["within"] and not req.allow_limit_excess:
                 raise RunError(limit_refusal(plan_id, usage))
             plan = self._plans.load(plan_id)
-            version = info["model_version_id"]
-            self._set(
-                job_id,
+            with job.lock:
+                if job.phase != "planning":
+                    return  # cancelled while planning: the machine never moved
+                job.phase = "streaming"
+            self._update(
+                job,
                 plan_id=plan_id,
-                model_version_id=version,
+                model_version_id=info["model_version_id"],
                 state="streaming",
                 cycles_planned=plan.cycles,
             )
@@ -348,110 +572,121 @@ class JobService:
 
             def on_samples(first: int, block: NDArray[Any]) -> None:
                 self._writer.add(job_id, first, block)
-                received[0] += block.shape[0]
+                job.blocks.append(block)
+                job.received += block.shape[0]
 
             def on_progress(done: int, total: int) -> None:
                 if time.monotonic() - last[0] > PROGRESS_WRITE_S:
                     last[0] = time.monotonic()
-                    self._set_best_effort(
-                        job_id, progress_pct=round(100.0 * done / total, 2), cycles_received=done
-                    )
+                    pct = round(100.0 * done / total, 2)
+                    self._update(job, progress_pct=pct, cycles_received=done)
 
             def should_cancel() -> bool:
-                return cancel.is_set() or self._writer.overflowing
+                return job.cancel.is_set() or self._writer.overflowing
 
             def on_running() -> None:
-                self._set_best_effort(job_id, state="running", started_at=_now())
+                self._update(job, state="running", started_at=_now())
 
             def on_sample_base(base: int) -> None:
-                self._set_retrying(job_id, 5.0, sample_base_index=base)
+                self._update(job, sample_base_index=base)
 
-            result = stream_run(
+            stream_run(
                 link, plan.command_records, plan.cycles, options, on_samples,
                 should_cancel=should_cancel, on_progress=on_progress,
-                on_running=on_running, on_sample_base=on_sample_base,
+                on_running=on_running, on_sample_base=on_sample_base, result=result,
             )  # fmt: skip
-            self._finish(job_id, plan, req, "done", None, result.overruns, result.duration_s)
         except RunCancelledError as exc:
-            state, err = (
+            state, error = (
                 ("failed", f"history store unavailable: {self._writer.last_error}")
                 if self._writer.overflowing
                 else ("cancelled", str(exc))
             )
-            self._finish(job_id, plan, req, state, err, None, None)
         except Exception as exc:  # every failure ends in the job's record
             log.warning("job %s failed: %s", job_id, exc)
-            self._finish(job_id, plan, req, "failed", f"{type(exc).__name__}: {exc}", None, None)
+            state, error = "failed", f"{type(exc).__name__}: {exc}"
         finally:
             if link is not None:
                 link.close()
+        try:
+            self._finish(job, plan, state, error, result)
+        finally:
             self._registry.release(req.machine_id, job_id)
-            self._cancel.pop(job_id, None)
 
     def _finish(
         self,
-        job_id: str,
+        job: LiveJob,
         plan: Plan | None,
-        req: JobRequest,
         state: str,
         error: str | None,
-        overruns: int | None,
-        duration_s: float | None,
+        result: StreamResult,
     ) -> None:
-        deadline = time.monotonic() + FINAL_FLUSH_TIMEOUT_S
-        while self._writer.pending_cycles and time.monotonic() < deadline:
-            if not self._writer.flush():
-                time.sleep(0.2)
-        if self._writer.pending_cycles and state == "done":
-            state, error = "failed", f"samples could not be stored: {self._writer.last_error}"
-        received = self._samples.count(job_id)
+        """Final state, counts, gaps and report from the samples received (memory only), then
+        stored behind this job's samples."""
+        with job.lock:
+            if job.phase == "final":
+                return  # cancelled before streaming: already final
+            job.phase = "finishing"
         expected = plan.cycles if plan is not None else None
-        gaps = (
-            [list(g) for g in self._samples.gaps(job_id, expected)] if received or expected else []
-        )
+        gaps = block_gaps(((int(b["nCycle"][0]), b.shape[0]) for b in job.blocks), expected)
         report = None
-        if plan is not None and received:
+        if plan is not None and job.blocks:
             try:
-                report = self._report(job_id, plan, req, overruns, duration_s)
+                rec = np.concatenate(job.blocks)
+                rec = rec[rec["nCycle"] < plan.cycles]
+                report = self._report(
+                    rec, plan, job.req.machine_id, job.req.mode, job.req.k_ce, job.req.du_max,
+                    overruns=result.overruns, underruns=result.underruns,
+                    samples_lost=result.samples_lost,
+                    duration_s=result.duration_s if state == "done" else None,
+                )  # fmt: skip
             except ContourTwinError as exc:
                 error = (error + "; " if error else "") + f"report: {exc}"
         final: dict[str, Any] = {
             "state": state,
             "error": error,
-            "cycles_received": received,
-            "gaps": gaps,
+            "cycles_received": job.received,
+            "gaps": [list(g) for g in gaps] if job.received or expected else [],
             "report": report,
             "finished_at": _now(),
         }
         if state == "done":
             final["progress_pct"] = 100.0
-        self._set_retrying(job_id, FINAL_FLUSH_TIMEOUT_S, **final)
+        with job.lock:
+            job.phase = "final"
+        self._publish_final(job, final, wait=True)
 
     def _report(
         self,
-        job_id: str,
+        rec: NDArray[Any],
         plan: Plan,
-        req: JobRequest,
-        overruns: int | None,
-        duration_s: float | None,
+        machine_id: str,
+        mode: CompensationMode,
+        k_ce: float | None,
+        du_max: tuple[float, ...] = DU_MAX_PAPER,
+        *,
+        overruns: int | None = None,
+        underruns: int | None = None,
+        samples_lost: int | None = None,
+        duration_s: float | None = None,
     ) -> dict[str, Any]:
-        rec = self._samples.query(job_id, 0, plan.cycles)
+        """The measured-vs-predicted report of samples ``rec`` (cycles < ``plan.cycles``, in
+        order) of a run of ``plan``; the counters are the run's own (None: unknown)."""
         n = rec.shape[0]
         if n == 0:
-            raise ContourTwinError("no samples stored")
+            raise ContourTwinError("no samples received")
         cycles = rec["nCycle"].astype(np.int64)
         pose = plan.pose[cycles]
-        machine = self._registry.get(req.machine_id).machine
-        correction = rec["fFeedback"] if req.mode.uses_feedback else None
+        machine = self._registry.get(machine_id).machine
+        correction = rec["fFeedback"] if mode.uses_feedback else None
         measured, _ = evaluate(
             machine,
             pose[:, :3],
             pose[:, 3:],
             np.ascontiguousarray(rec["fAxisAct"]),
             correction,
-            np.asarray(req.du_max),
+            np.asarray(du_max),
         )
-        predicted = plan.predicted_mpcc if req.mode.uses_mpcc else plan.predicted_none
+        predicted = plan.predicted_mpcc if mode.uses_mpcc else plan.predicted_none
         applied = limit_usage(
             np.ascontiguousarray(rec["fAxisApplied"]), plan.dt_s, machine.command_limits
         )
@@ -474,9 +709,11 @@ class JobService:
             "recipe": plan.recipe.to_dict(),
             "cycles": n,
             "overruns": overruns,
+            "underruns": underruns,
+            "samples_lost": samples_lost,
             "duration_s": None if duration_s is None else round(duration_s, 3),
-            "mode": req.mode.value,
-            "k_ce": req.k_ce,
+            "mode": mode.value,
+            "k_ce": k_ce,
         }
 
 

@@ -10,7 +10,7 @@ from shared.machine import Machine
 from twin_server.interpolation import Interpolation
 from twin_server.repositories.toolpaths import ToolpathRecord, ToolpathRepository
 from twin_server.services.errors import NotFoundError
-from twin_server.services.interpolation import interpolate_toolpath
+from twin_server.services.interpolation import check_cycles, interpolate_toolpath
 from twin_server.toolpath.gcode import GcodeOptions
 from twin_server.toolpath.loader import ToolpathFormat, detect_format, parse_toolpath
 from twin_server.toolpath.model import Toolpath, summarize
@@ -102,9 +102,13 @@ class ToolpathService:
         return toolpath_from_document(doc)
 
     def interpolate(self, toolpath_id: str, *, feed_override: float = 1.0) -> Interpolation:
-        """Interpolate a stored toolpath on the server's machine."""
+        """Interpolate a stored toolpath on the server's machine; raises
+        :class:`LimitExceededError` before interpolating when it needs more cycles than the
+        limit."""
+        toolpath = self.toolpath(toolpath_id)
+        check_cycles(toolpath, self._machine, self._max_cycles, feed_override=feed_override)
         return interpolate_toolpath(
-            self.toolpath(toolpath_id),
+            toolpath,
             self._machine,
             feed_override=feed_override,
             max_cycles=self._max_cycles,

@@ -8,6 +8,7 @@ per-path limits and, for imported G-code, the report of the fit that produced th
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,6 +27,14 @@ _SUBINTERVALS_PER_SPAN = 4
 # A second-point curve must keep its stated distance at the control points within this ratio:
 # loose enough for CAM output rounded to 4 decimals, tight enough to catch a unit mistake.
 SECOND_POINT_DISTANCE_RTOL = 0.01
+# Bounds of every toolpath (docs/toolpaths.md): shorter paths are degenerate (all points equal
+# or rounding noise, nothing to interpolate), feeds outside the range are unit mistakes. 1 µm is
+# the finest feature a five-axis contour carries; 0.001 mm/s (0.06 mm/min) is below any cutting
+# feed, 10 m/s (600 m/min) above the rapid traverse of linear-motor machines.
+MIN_LENGTH_M = 1e-6
+FEED_MIN_M_PER_S = 1e-6
+FEED_MAX_M_PER_S = 10.0
+CONTROL_CHARACTERS = re.compile(r"[\x00-\x1f\x7f]")
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,11 +115,18 @@ class Toolpath:
     fit : FitReport or None
         Set by the G-code importers whose curves are fitted; ``None`` for exact data.
 
+    Attributes
+    ----------
+    length_m : float
+        Arc length of the tool-tip curve, m (computed once here).
+
     Raises
     ------
     ToolpathError
         Distance missing or given for the wrong form, distance not kept at the control points,
-        or the orientation vanishes somewhere on the path.
+        the orientation vanishes somewhere on the path, the tool-tip curve is shorter than
+        :data:`MIN_LENGTH_M`, the feed is outside [:data:`FEED_MIN_M_PER_S`,
+        :data:`FEED_MAX_M_PER_S`] or the name holds control characters.
     """
 
     name: str
@@ -119,8 +135,21 @@ class Toolpath:
     second_point_distance_m: float | None = None
     description: str = ""
     fit: FitReport | None = None
+    length_m: float = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        if not self.name or CONTROL_CHARACTERS.search(self.name):
+            raise ToolpathError(
+                f"name: expected a non-empty name without control characters, got {self.name!r}",
+                where="name",
+            )
+        feed = self.path.feed_m_per_s
+        if not FEED_MIN_M_PER_S <= feed <= FEED_MAX_M_PER_S:
+            raise ToolpathError(
+                f"feed_mm_per_s: expected {FEED_MIN_M_PER_S * 1e3:g} to "
+                f"{FEED_MAX_M_PER_S * 1e3:g} mm/s, got {feed * 1e3:.6g} mm/s",
+                where="feed_mm_per_s",
+            )
         second = self.path.form is OrientationForm.SECOND_POINT
         d = self.second_point_distance_m
         if second and d is None:
@@ -139,6 +168,14 @@ class Toolpath:
                     f"control point, not the stated {d * 1e3:.6g} mm (within 1 %)",
                     where=f"orientation.points_mm.{i}",
                 )
+        length = arc_length_m(self.path.tip)
+        if not length >= MIN_LENGTH_M:
+            raise ToolpathError(
+                f"tip_mm: the tool-tip path is {length * 1e3:.3g} mm long, shorter than the "
+                f"minimum {MIN_LENGTH_M * 1e3:g} mm (all points equal, or nothing to machine)",
+                where="tip_mm",
+            )
+        object.__setattr__(self, "length_m", length)
         # Raises if the orientation is zero anywhere on the sampled path.
         self.path.orientation(span_samples(self.path.tip))
 
@@ -194,7 +231,7 @@ def arc_length_m(curve: Nurbs) -> float:
 def summarize(toolpath: Toolpath) -> ToolpathSummary:
     """Length, bounds and machining time at the programmed feed of ``toolpath``."""
     tip = toolpath.path.tip
-    length = arc_length_m(tip)
+    length = toolpath.length_m
     pts = tip(span_samples(tip))
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     feed = toolpath.path.feed_m_per_s

@@ -17,13 +17,30 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError
 
 from shared.units import M_PER_MM, MM_PER_M
-from twin_server.toolpath.model import FitReport, Toolpath, ToolpathLimits, ToolpathSummary
+from twin_server.toolpath.model import (
+    FEED_MAX_M_PER_S,
+    FEED_MIN_M_PER_S,
+    FitReport,
+    Toolpath,
+    ToolpathLimits,
+    ToolpathSummary,
+)
 from twin_server.toolpath.nurbs import DualNurbsPath, Nurbs, OrientationForm, ToolpathError
 
 FiniteFloat = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 PositiveFloat = Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)]
 Point3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
-Name = Annotated[str, Field(min_length=1, max_length=100)]
+NAME_PATTERN = r"^[^\x00-\x1f\x7f]+$"
+"""A name: no control characters (a NUL cannot be stored in a PostgreSQL text column)."""
+TEXT_PATTERN = r"^[^\x00-\x08\x0b\x0c\x0e-\x1f\x7f]*$"
+"""Free text: no control characters but tab and line breaks."""
+Name = Annotated[str, Field(min_length=1, max_length=100, pattern=NAME_PATTERN)]
+FEED_MIN_MM_PER_S = FEED_MIN_M_PER_S * MM_PER_M
+FEED_MAX_MM_PER_S = FEED_MAX_M_PER_S * MM_PER_M
+
+
+def _bounded(lo: float, hi: float, description: str) -> Any:
+    return Field(ge=lo, le=hi, allow_inf_nan=False, description=description)
 
 
 class _Document(BaseModel):
@@ -67,9 +84,29 @@ Orientation = Annotated[VectorOrientation | SecondPointOrientation, Field(discri
 class LimitsDocument(_Document):
     """Optional per-path limits; omitted ones leave the interpolator's setting in force."""
 
-    tip_acceleration_mm_per_s2: PositiveFloat | None = None
-    tip_jerk_mm_per_s3: PositiveFloat | None = None
-    chord_error_mm: PositiveFloat | None = None
+    tip_acceleration_mm_per_s2: Annotated[
+        float | None, Strict(), _bounded(1e-2, 1e6, "Tangential tool-tip acceleration, mm/s^2")
+    ] = None
+    tip_jerk_mm_per_s3: Annotated[
+        float | None, Strict(), _bounded(1e-1, 1e9, "Tangential tool-tip jerk, mm/s^3")
+    ] = None
+    chord_error_mm: Annotated[
+        float | None, Strict(), _bounded(1e-6, 10.0, "Largest chord error, mm")
+    ] = None
+
+
+# The OpenAPI example of the upload: a straight 10 mm move, the tool tilted 10 deg about X.
+_EXAMPLE: dict[str, Any] = {
+    "name": "line",
+    "degree": 1,
+    "knots": [0.0, 0.0, 1.0, 1.0],
+    "tip_mm": [[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]],
+    "orientation": {
+        "form": "vector",
+        "points": [[0.0, 0.173648178, -0.984807753], [0.0, 0.173648178, -0.984807753]],
+    },
+    "feed_mm_per_s": 20.0,
+}
 
 
 class ToolpathDocument(_Document):
@@ -79,9 +116,11 @@ class ToolpathDocument(_Document):
     (no unit), clamped and non-decreasing with ``len(knots) = len(tip_mm) + degree + 1``.
     """
 
+    model_config = ConfigDict(json_schema_extra={"examples": [_EXAMPLE]})
+
     format_version: Literal[1] = 1
     name: Name
-    description: Annotated[str, Field(max_length=2000)] = ""
+    description: Annotated[str, Field(max_length=2000, pattern=TEXT_PATTERN)] = ""
     degree: Annotated[int, Strict(), Field(ge=1, le=9)]
     knots: Annotated[list[FiniteFloat], Field(min_length=4)]
     weights: Annotated[
@@ -92,7 +131,11 @@ class ToolpathDocument(_Document):
         list[Point3], Field(min_length=2, description="Control points of the tool tip P(u), mm")
     ]
     orientation: Orientation
-    feed_mm_per_s: Annotated[PositiveFloat, Field(description="Programmed tool-tip feed, mm/s")]
+    feed_mm_per_s: Annotated[
+        float,
+        Strict(),
+        _bounded(FEED_MIN_MM_PER_S, FEED_MAX_MM_PER_S, "Programmed tool-tip feed, mm/s"),
+    ]
     limits: LimitsDocument | None = None
 
 

@@ -132,9 +132,16 @@ IF GVL_Twin.stControl.nSequence <> nSequenceSeen THEN
             sError := 'RESET refused while RUNNING';
         ELSE
             (* Back to a clean IDLE: records of an interrupted run are dropped, so the next
-               job starts on an empty ring. *)
-            GVL_Twin.nCmdReadIndex := GVL_Twin.nCmdWriteIndex;
-            GVL_Twin.stStatus.eState := GVL_TwinConst.TwinState_IDLE;
+               job starts on an empty ring. During a controlled stop the axes brake to rest
+               first (HOLDING), then the ring is emptied and the state is IDLE. *)
+            IF bStopping THEN
+                bDropAfterStop := TRUE;
+                GVL_Twin.stStatus.eState := GVL_TwinConst.TwinState_HOLDING;
+            ELSE
+                GVL_Twin.nCmdReadIndex := GVL_Twin.nCmdWriteIndex;
+                GVL_Twin.stStatus.eState := GVL_TwinConst.TwinState_IDLE;
+                bDropAfterStop := FALSE;
+            END_IF
             GVL_Twin.stStatus.nFlags := 0;
             GVL_Twin.stStatus.fLateMax_us := 0.0;
             GVL_Twin.stStatus.fComputeMax_us := 0.0;
@@ -142,7 +149,6 @@ IF GVL_Twin.stControl.nSequence <> nSequenceSeen THEN
             GVL_Twin.stStatus.nLastError := GVL_TwinConst.LoopError_NONE;
             GVL_Twin.stStatus.sLastError := '';
             bSampling := FALSE;
-            bDropAfterStop := FALSE;
         END_IF
     ELSIF nCommand <> GVL_TwinConst.ControlCommand_NONE THEN
         nError := GVL_TwinConst.LoopError_UNKNOWN_COMMAND;

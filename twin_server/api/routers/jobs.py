@@ -19,8 +19,20 @@ from shared.axes import LINEAR_AXES, Axis
 from shared.contour import contour_errors
 from shared.errors import ContourTwinError
 from shared.units import DEG_PER_RAD, MM_PER_M, MRAD_PER_RAD, UM_PER_M
-from twin_server.api.deps import JobsDep, MachinesDep, PlansDep, SettingsDep, WriteAccess
+from twin_server.api.deps import (
+    FromCycleQuery,
+    JobIdPath,
+    JobsDep,
+    MachinesDep,
+    PlansDep,
+    SettingsDep,
+    ToCycleQuery,
+    WriteAccess,
+    cycle_range,
+)
+from twin_server.api.schemas import Flag, KCe, ResourceId
 from twin_server.planning import CompensationMode
+from twin_server.services.errors import FieldError
 from twin_server.services.jobs import JobRequest
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
@@ -33,12 +45,12 @@ class JobCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    machine_id: str
-    toolpath_id: str | None = None
-    plan_id: str | None = None
+    machine_id: ResourceId
+    toolpath_id: ResourceId | None = None
+    plan_id: ResourceId | None = None
     mode: CompensationMode = CompensationMode.MPCC
-    k_ce: Annotated[float | None, Field(ge=0, le=100)] = None
-    allow_limit_excess: bool = Field(
+    k_ce: KCe = None
+    allow_limit_excess: Flag = Field(
         False,
         description="run a plan whose commands exceed the machine's command limits "
         "(refused otherwise: the drives would not follow it)",
@@ -73,14 +85,14 @@ def list_jobs(
 
 
 @router.get("/{job_id}", summary="One job: state, progress, gaps, report")
-def get_job(job_id: str, jobs: JobsDep) -> dict[str, Any]:
+def get_job(job_id: JobIdPath, jobs: JobsDep) -> dict[str, Any]:
     return jobs.get(job_id)
 
 
 @router.post(
     "/{job_id}/cancel", dependencies=[WriteAccess], summary="Bring the machine to a controlled stop"
 )
-def cancel_job(job_id: str, jobs: JobsDep) -> dict[str, Any]:
+def cancel_job(job_id: JobIdPath, jobs: JobsDep) -> dict[str, Any]:
     return jobs.cancel(job_id)
 
 
@@ -93,11 +105,11 @@ def cancel_job(job_id: str, jobs: JobsDep) -> dict[str, Any]:
     ),
 )
 def get_samples(
-    job_id: str,
+    job_id: JobIdPath,
     jobs: JobsDep,
     settings: SettingsDep,
-    from_cycle: Annotated[int, Query(alias="from", ge=0)] = 0,
-    to_cycle: Annotated[int | None, Query(alias="to", ge=0)] = None,
+    from_cycle: FromCycleQuery = 0,
+    to_cycle: ToCycleQuery = None,
     fields: Annotated[str | None, Query(description="comma-separated member names")] = None,
     format: SampleFormat = SampleFormat.JSON,
 ) -> Any:
@@ -105,17 +117,17 @@ def get_samples(
         list(SAMPLE_FIELDS) if not fields else [f.strip() for f in fields.split(",") if f.strip()]
     )
     unknown = [n for n in names if n not in SAMPLE_FIELDS]
-    if unknown:
+    if unknown:  # 400, as before (clients test for it)
         raise ContourTwinError(
             f"unknown sample fields {unknown}; known: {', '.join(SAMPLE_FIELDS)}"
         )
     limit = settings.max_sample_query_cycles
-    if to_cycle is None:
-        to_cycle = from_cycle + limit
+    from_cycle, to_cycle = cycle_range(from_cycle, to_cycle, limit)
     if to_cycle - from_cycle > limit:
-        raise ContourTwinError(
-            f"range of {to_cycle - from_cycle} cycles exceeds {limit} "
-            "(setting TWIN_MAX_SAMPLE_QUERY_CYCLES)"
+        raise FieldError(
+            f"query.to: a range of {to_cycle - from_cycle} cycles exceeds {limit} "
+            "(setting TWIN_MAX_SAMPLE_QUERY_CYCLES)",
+            where="query.to",
         )
     rec = jobs.samples(job_id, from_cycle, to_cycle)
     if format is SampleFormat.CSV:
@@ -169,7 +181,7 @@ def _csv(rec: np.ndarray, names: list[str]) -> str:
     ),
 )
 def get_trace(
-    job_id: str,
+    job_id: JobIdPath,
     jobs: JobsDep,
     plans: PlansDep,
     machines: MachinesDep,

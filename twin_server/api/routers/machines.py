@@ -10,7 +10,7 @@ from typing import Any
 from fastapi import APIRouter, Request
 from fastapi.responses import Response, StreamingResponse
 
-from twin_server.api.deps import MachinesDep
+from twin_server.api.deps import MachineIdPath, MachinesDep
 
 router = APIRouter(prefix="/machines", tags=["machines"])
 
@@ -21,7 +21,7 @@ def list_machines(machines: MachinesDep) -> list[dict[str, Any]]:
 
 
 @router.get("/{machine_id}", summary="One machine's configuration")
-def get_machine(machine_id: str, machines: MachinesDep) -> dict[str, Any]:
+def get_machine(machine_id: MachineIdPath, machines: MachinesDep) -> dict[str, Any]:
     return machines.describe(machine_id)
 
 
@@ -34,7 +34,7 @@ def get_machine(machine_id: str, machines: MachinesDep) -> dict[str, Any]:
         "when it is older than the stale setting (0.5 s)."
     ),
 )
-async def get_status(machine_id: str, machines: MachinesDep) -> Response:
+async def get_status(machine_id: MachineIdPath, machines: MachinesDep) -> Response:
     # async and pre-serialised: this is the endpoint dashboards poll every 100 ms.
     return Response(machines.status_json(machine_id), media_type="application/json")
 
@@ -45,7 +45,7 @@ async def get_status(machine_id: str, machines: MachinesDep) -> Response:
     response_class=StreamingResponse,
 )
 async def stream_status(
-    machine_id: str, request: Request, machines: MachinesDep
+    machine_id: MachineIdPath, request: Request, machines: MachinesDep
 ) -> StreamingResponse:
     machines.get(machine_id)  # 404 before the stream starts
 

@@ -4,13 +4,21 @@ identified from stored runs, promotion, the closed improve loop and feed-optimis
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, model_validator
 
 from shared.units import M_PER_UM
-from twin_server.api.deps import ImproveDep, ModelsDep, WriteAccess
+from twin_server.api.deps import (
+    ImproveDep,
+    MachineIdPath,
+    ModelsDep,
+    SessionIdPath,
+    VersionPath,
+    WriteAccess,
+)
+from twin_server.api.schemas import Flag, KCe, ResourceId
 from twin_server.planning import CompensationMode
 from twin_server.services.models import IMPROVE_MAX_RUNS, ImproveRequest
 
@@ -22,10 +30,10 @@ class IdentifyRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
-    job_ids: list[str] | None = None
+    job_ids: Annotated[list[ResourceId] | None, Field(max_length=1000)] = None
     time_from: Annotated[datetime | None, Field(alias="from")] = None
     time_to: Annotated[datetime | None, Field(alias="to")] = None
-    promote: bool = False
+    promote: Flag = False
 
     @model_validator(mode="after")
     def _one_source(self) -> IdentifyRequest:
@@ -41,11 +49,13 @@ class ImproveBody(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    toolpath_id: str
-    runs: Annotated[int, Field(ge=1, le=IMPROVE_MAX_RUNS)] = 3
-    mode: CompensationMode = CompensationMode.MPCC
-    k_ce: Annotated[float | None, Field(ge=0, le=100)] = None
-    learning: bool = False
+    toolpath_id: ResourceId
+    runs: Annotated[int, Strict(), Field(ge=1, le=IMPROVE_MAX_RUNS)] = 3
+    mode: Literal["mpcc", "mpcc+feedback"] = Field(
+        "mpcc", description="a compensating mode: improve identifies the model MPCC uses"
+    )
+    k_ce: KCe = None
+    learning: Flag = False
 
 
 class FeedBody(BaseModel):
@@ -54,18 +64,18 @@ class FeedBody(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    toolpath_id: str
-    ttp_tolerance_um: Annotated[float, Field(gt=0, le=10_000)]
-    k_ce: Annotated[float | None, Field(ge=0, le=100)] = None
+    toolpath_id: ResourceId
+    ttp_tolerance_um: Annotated[float, Strict(), Field(ge=0.01, le=10_000)]
+    k_ce: KCe = None
 
 
 @router.get("/{machine_id}/models", summary="Model versions (0: the machine file)")
-def list_models(machine_id: str, models: ModelsDep) -> list[dict[str, Any]]:
+def list_models(machine_id: MachineIdPath, models: ModelsDep) -> list[dict[str, Any]]:
     return models.versions(machine_id)
 
 
 @router.get("/{machine_id}/models/{version}", summary="One model version with its fit report")
-def get_model(machine_id: str, version: int, models: ModelsDep) -> dict[str, Any]:
+def get_model(machine_id: MachineIdPath, version: VersionPath, models: ModelsDep) -> dict[str, Any]:
     return models.get(machine_id, version)
 
 
@@ -74,7 +84,9 @@ def get_model(machine_id: str, version: int, models: ModelsDep) -> dict[str, Any
     dependencies=[WriteAccess],
     summary="Make a version the model of the machine's next plans (0: the machine file)",
 )
-def promote_model(machine_id: str, version: int, models: ModelsDep) -> dict[str, Any]:
+def promote_model(
+    machine_id: MachineIdPath, version: VersionPath, models: ModelsDep
+) -> dict[str, Any]:
     return models.promote(machine_id, version)
 
 
@@ -89,7 +101,7 @@ def promote_model(machine_id: str, version: int, models: ModelsDep) -> dict[str,
         "excite are reported as `not identifiable` and keep the previous model's value."
     ),
 )
-def identify(machine_id: str, body: IdentifyRequest, models: ModelsDep) -> dict[str, Any]:
+def identify(machine_id: MachineIdPath, body: IdentifyRequest, models: ModelsDep) -> dict[str, Any]:
     return models.identify(
         machine_id,
         job_ids=body.job_ids or None,
@@ -105,17 +117,22 @@ def identify(machine_id: str, body: IdentifyRequest, models: ModelsDep) -> dict[
     dependencies=[WriteAccess],
     summary="Closed loop: run, identify, re-plan with the new model, run again (background)",
 )
-def start_improve(machine_id: str, body: ImproveBody, improve: ImproveDep) -> dict[str, Any]:
+def start_improve(
+    machine_id: MachineIdPath, body: ImproveBody, improve: ImproveDep
+) -> dict[str, Any]:
     return improve.start(
         ImproveRequest(
-            machine_id=machine_id, toolpath_id=body.toolpath_id, runs=body.runs, mode=body.mode,
+            machine_id=machine_id, toolpath_id=body.toolpath_id, runs=body.runs,
+            mode=CompensationMode(body.mode),
             k_ce=body.k_ce, learning=body.learning,
         )
     )  # fmt: skip
 
 
 @router.get("/{machine_id}/improve/{session_id}", summary="An improve session and its runs")
-def get_improve_session(machine_id: str, session_id: str, improve: ImproveDep) -> dict[str, Any]:
+def get_improve_session(
+    machine_id: MachineIdPath, session_id: SessionIdPath, improve: ImproveDep
+) -> dict[str, Any]:
     return improve.get(machine_id, session_id)
 
 
@@ -130,7 +147,7 @@ def get_improve_session(machine_id: str, session_id: str, improve: ImproveDep) -
         "Run it with `POST /jobs {plan_id, mode: mpcc}`."
     ),
 )
-def optimize_feed(machine_id: str, body: FeedBody, models: ModelsDep) -> dict[str, Any]:
+def optimize_feed(machine_id: MachineIdPath, body: FeedBody, models: ModelsDep) -> dict[str, Any]:
     plan_id = models.create_plan(
         machine_id,
         body.toolpath_id,

@@ -12,8 +12,20 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from shared.ads_contract import COMMAND_DTYPE
 from shared.errors import ContourTwinError
-from twin_server.api.deps import PlansDep, SettingsDep, WriteAccess
+from twin_server.api.deps import (
+    DB_INT_MAX,
+    FromCycleQuery,
+    PlanIdPath,
+    PlansDep,
+    SettingsDep,
+    ToCycleQuery,
+    ToolpathIdPath,
+    WriteAccess,
+    cycle_range,
+)
+from twin_server.api.schemas import Flag, KCe, ResourceId
 from twin_server.planning import CompensationKind, PlanRecipe
+from twin_server.services.errors import FieldError
 
 router = APIRouter(tags=["plans"])
 
@@ -23,22 +35,25 @@ class PlanCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    machine_id: str
-    mpcc: bool = Field(True, description="pre-compensate (false: the interpolated commands)")
+    machine_id: ResourceId
+    mpcc: Flag = Field(True, description="pre-compensate (false: the interpolated commands)")
     compensation: CompensationKind | None = Field(
         None,
         description="constrained (default with mpcc: the command limits as constraints), "
         "mpcc (the paper's unconstrained closed form, for comparison) or none",
     )
-    friction: bool = Field(True, description="compensate the model's Coulomb friction")
-    k_ce: Annotated[float | None, Field(ge=0, le=100)] = None
+    friction: Flag = Field(True, description="compensate the model's Coulomb friction")
+    k_ce: KCe = None
 
     def recipe(self) -> PlanRecipe:
         kind = self.compensation
         if kind is None:
             kind = CompensationKind.CONSTRAINED if self.mpcc else CompensationKind.NONE
         elif (kind is CompensationKind.NONE) == self.mpcc:
-            raise ContourTwinError(f"compensation {kind.value} contradicts mpcc {self.mpcc}")
+            raise FieldError(
+                f"body.compensation: {kind.value} contradicts mpcc {self.mpcc}",
+                where="body.compensation",
+            )
         return PlanRecipe(compensation=kind, friction=self.friction and kind.value != "none")
 
 
@@ -48,13 +63,13 @@ class PlanCreate(BaseModel):
     dependencies=[WriteAccess],
     summary="Plan a toolpath (background job)",
 )
-def create_plan(toolpath_id: str, body: PlanCreate, plans: PlansDep) -> dict[str, Any]:
+def create_plan(toolpath_id: ToolpathIdPath, body: PlanCreate, plans: PlansDep) -> dict[str, Any]:
     plan_id = plans.create(toolpath_id, body.machine_id, body.recipe(), k_ce=body.k_ce)
     return plans.get(plan_id)
 
 
 @router.get("/plans/{plan_id}", summary="A plan: state, progress, predicted figures, critical K_ce")
-def get_plan(plan_id: str, plans: PlansDep) -> dict[str, Any]:
+def get_plan(plan_id: PlanIdPath, plans: PlansDep) -> dict[str, Any]:
     return plans.get(plan_id)
 
 
@@ -72,30 +87,33 @@ COMMAND_FIELDS = tuple(n for n in COMMAND_DTYPE.names or () if n != "nReserved")
     ),
 )
 def get_commands(
-    plan_id: str,
+    plan_id: PlanIdPath,
     plans: PlansDep,
     settings: SettingsDep,
-    from_cycle: Annotated[int, Query(alias="from", ge=0)] = 0,
-    to_cycle: Annotated[int | None, Query(alias="to", ge=0)] = None,
-    every: Annotated[int, Query(ge=1, description="every n-th cycle")] = 1,
+    from_cycle: FromCycleQuery = 0,
+    to_cycle: ToCycleQuery = None,
+    every: Annotated[int, Query(ge=1, le=DB_INT_MAX, description="every n-th cycle")] = 1,
     fields: Annotated[str | None, Query(description="comma-separated member names")] = None,
 ) -> dict[str, Any]:
     names = (
         list(COMMAND_FIELDS) if not fields else [f.strip() for f in fields.split(",") if f.strip()]
     )
     unknown = [n for n in names if n not in COMMAND_FIELDS]
-    if unknown:
+    if unknown:  # 400, as before (clients test for it)
         raise ContourTwinError(
             f"unknown command fields {unknown}; known: {', '.join(COMMAND_FIELDS)}"
         )
+    if to_cycle is not None:
+        cycle_range(from_cycle, to_cycle, 0)  # to before from: 422
     plan = plans.load(plan_id)
     stop = plan.cycles if to_cycle is None else min(to_cycle, plan.cycles)
     start = min(from_cycle, stop)
     limit = settings.max_sample_query_cycles
     if (stop - start) // every > limit:
-        raise ContourTwinError(
-            f"range of {(stop - start) // every} records exceeds {limit} "
-            "(setting TWIN_MAX_SAMPLE_QUERY_CYCLES; raise `every`)"
+        raise FieldError(
+            f"query.every: a range of {(stop - start) // every} records exceeds {limit} "
+            "(setting TWIN_MAX_SAMPLE_QUERY_CYCLES; raise `every`)",
+            where="query.every",
         )
     rec = plan.command_records(start, stop)[::every]
     return {

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query, Request, Response
 
 from shared.units import DEG_PER_RAD, M_PER_MM, MM_PER_M, RAD_PER_DEG
-from twin_server.api.deps import ToolpathServiceDep, UploadDep, WriteAccess
+from twin_server.api.deps import ToolpathIdPath, ToolpathServiceDep, UploadDep, WriteAccess
 from twin_server.api.errors import ErrorBody
 from twin_server.api.schemas import InterpolationResult, ToolpathDetail, ToolpathItem
 from twin_server.repositories.toolpaths import ToolpathRecord
@@ -16,6 +16,7 @@ from twin_server.services.interpolation import interpolation_npz
 from twin_server.toolpath.fit import DEFAULT_ORIENTATION_TOLERANCE_RAD, DEFAULT_TIP_TOLERANCE_M
 from twin_server.toolpath.gcode import GcodeOptions, VectorConvention
 from twin_server.toolpath.loader import ToolpathFormat
+from twin_server.toolpath.schema import NAME_PATTERN
 
 router = APIRouter(prefix="/toolpaths", tags=["toolpaths"])
 
@@ -79,17 +80,20 @@ def create_toolpath(
         ToolpathFormat, Query(description="Source format; auto: JSON by content type or text")
     ] = ToolpathFormat.AUTO,
     name: Annotated[
-        str | None, Query(min_length=1, max_length=100, description="Name of the toolpath")
+        str | None,
+        Query(
+            min_length=1, max_length=100, pattern=NAME_PATTERN, description="Name of the toolpath"
+        ),
     ] = None,
     vector_convention: Annotated[
         VectorConvention, Query(description="Sign of the program's tool vectors (I J K)")
     ] = VectorConvention.TIP_TO_PIVOT,
     tolerance_mm: Annotated[
-        float, Query(gt=0, le=1, description="G01 fit: largest tool-tip error, mm")
+        float, Query(ge=1e-6, le=1, description="G01 fit: largest tool-tip error, mm")
     ] = DEFAULT_TIP_TOLERANCE_M * MM_PER_M,
     orientation_tolerance_deg: Annotated[
         float,
-        Query(gt=0, le=5, description="G01 and G06.2 A/C fit: largest orientation error, deg"),
+        Query(ge=1e-6, le=5, description="G01 and G06.2 A/C fit: largest orientation error, deg"),
     ] = DEFAULT_ORIENTATION_TOLERANCE_RAD * DEG_PER_RAD,
 ) -> ToolpathItem:
     """Parse and store a toolpath; answers its id and summary. Nothing is stored on error."""
@@ -121,7 +125,7 @@ def list_toolpaths(service: ToolpathServiceDep) -> list[ToolpathItem]:
     responses=_ERRORS,
     summary="Get a stored toolpath",
 )
-def get_toolpath(toolpath_id: str, service: ToolpathServiceDep) -> ToolpathDetail:
+def get_toolpath(toolpath_id: ToolpathIdPath, service: ToolpathServiceDep) -> ToolpathDetail:
     """A stored toolpath with its curves in the JSON form."""
     return ToolpathDetail.model_validate(service.get(toolpath_id))
 
@@ -137,16 +141,20 @@ def get_toolpath(toolpath_id: str, service: ToolpathServiceDep) -> ToolpathDetai
         },
     },
     summary="Interpolate a stored toolpath on the server's machine",
+    description="Costly (up to TWIN_MAX_INTERPOLATION_CYCLES cycles): needs write access.",
+    dependencies=[WriteAccess],
 )
 def interpolate_toolpath(
-    toolpath_id: str,
+    toolpath_id: ToolpathIdPath,
     service: ToolpathServiceDep,
     arrays: Annotated[
         ArraysQuery,
         Query(description="Per-cycle arrays: none, json (display units) or npy (.npz, SI)"),
     ] = ArraysQuery.NONE,
     every: Annotated[int, Query(ge=1, description="With arrays=json: every n-th cycle")] = 1,
-    feed_override: Annotated[float, Query(gt=0, le=2, description="Factor on the feed")] = 1.0,
+    feed_override: Annotated[
+        float, Query(ge=0.01, le=2, description="Factor on the feed (1 % to 200 %)")
+    ] = 1.0,
 ) -> InterpolationResult | Response:
     """Summary figures of the interpolation and, on request, its per-cycle arrays."""
     result = service.interpolate(toolpath_id, feed_override=feed_override)
