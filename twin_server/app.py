@@ -19,12 +19,14 @@ from shared.machine_file import load_machine
 from twin_server.api.errors import install_error_handlers
 from twin_server.api.guard import RequestGuard, allowed_host_names
 from twin_server.api.openapi import install_openapi
-from twin_server.api.routers import dashboard, jobs, machines, models, plans, toolpaths
-from twin_server.db.engine import check_schema, make_engine, upgrade
+from twin_server.api.routers import dashboard, jobs, machines, models, plans, system, toolpaths
+from twin_server.controller.link import set_local_net_id
+from twin_server.db.engine import check_schema, is_new_sqlite, make_engine, upgrade
 from twin_server.db.models import MachineRow
 from twin_server.history import HistoryWriter, plan_store, sample_store
 from twin_server.planning import PlanService, ToolpathLoader
 from twin_server.repositories.toolpaths import SqlToolpathRepository
+from twin_server.services.health import HealthService, package_version
 from twin_server.services.jobs import JobService
 from twin_server.services.machines import MachineRegistry
 from twin_server.services.models import ImproveService, ModelService
@@ -81,8 +83,12 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
         The database schema is not at the migrations' head.
     """
     settings = settings if settings is not None else load_settings()
+    if settings.local_ams_net_id is not None:
+        set_local_net_id(settings.local_ams_net_id)
     url = settings.effective_database_url
-    if migrate:
+    if migrate or is_new_sqlite(url):
+        # A new SQLite database gets its schema by itself (zero set-up); anything else only
+        # on request, since migrating a shared server's schema is the operator's decision.
         upgrade(url)
     engine = make_engine(
         url,
@@ -92,7 +98,11 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
     )
     check_schema(engine)
     registry = MachineRegistry(
-        settings.machines, settings.status_poll_s, settings.status_stale_s, settings.ads_timeout_ms
+        settings.machines,
+        settings.status_poll_s,
+        settings.status_stale_s,
+        settings.ads_timeout_ms,
+        settings.link_retry_max_s,
     )
     sync_machine_rows(engine, settings)
     toolpath_repo = SqlToolpathRepository(engine, settings.max_stored_toolpaths)
@@ -123,8 +133,10 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
     app = FastAPI(
         title="contour-twin",
         summary="Digital twin for five-axis machine tools: toolpaths, plans, jobs, history",
-        version="0.1.0",
+        version=package_version(),
         lifespan=lifespan,
+        docs_url=None,  # served by the dashboard router from local assets (no CDN)
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.machine = load_machine(settings.machine_file)
@@ -141,6 +153,7 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
     )
     app.state.models.load_promoted()
     app.state.improve = ImproveService(app.state.models)
+    app.state.health = HealthService(engine, registry)
     install_error_handlers(app)
     install_openapi(app, [m.id for m in settings.machines])
     app.add_middleware(
@@ -152,5 +165,6 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
     for module in (toolpaths, plans, machines, jobs):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(models.router, prefix=API_PREFIX)
+    app.include_router(system.router, prefix=API_PREFIX)
     app.include_router(dashboard.router)  # the web dashboard at / (twin_server/dashboard)
     return app

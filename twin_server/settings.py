@@ -11,9 +11,9 @@ from __future__ import annotations
 import ipaddress
 import os
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -21,8 +21,12 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_MACHINE_FILE = PROJECT_ROOT / "machines" / "well_damped_ac_head.toml"
+from shared.errors import ConfigError
+from shared.resources import default_machine_file, shipped_file
+
+DEFAULT_MACHINE_FILE = default_machine_file()
+DATA_DIR = Path("var")
+"""Where the SQLite default and a generated token live, relative to the working directory."""
 NET_ID_PATTERN = r"^\d{1,3}(\.\d{1,3}){5}$"
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 """Machine ids and every id the API hands out (toolpaths, plans, jobs are 32 hex digits)."""
@@ -113,10 +117,10 @@ class TwinSettings(BaseSettings):
     host: str = "127.0.0.1"
     port: Annotated[int, Field(gt=0, lt=65536)] = 8000
     database_url: str | None = None
-    database_path: Path = PROJECT_ROOT / "var" / "contour-twin.sqlite"
+    database_path: Path = DATA_DIR / "contour-twin.sqlite"
     machines: tuple[MachineConfig, ...] = ()
     api_token: SecretStr | None = None
-    token_file: Path = PROJECT_ROOT / "var" / "api-token"
+    token_file: Path = DATA_DIR / "api-token"
     status_poll_s: Annotated[float, Field(gt=0, le=10)] = 0.1
     status_stale_s: Annotated[float, Field(gt=0)] = 0.5
     ads_timeout_ms: Annotated[int, Field(ge=50, le=60_000)] = 1000
@@ -139,6 +143,19 @@ class TwinSettings(BaseSettings):
     allowed_hosts: tuple[Annotated[str, Field(min_length=1, max_length=255)], ...] = ()
     allowed_origins: tuple[Annotated[str, Field(pattern=ORIGIN_PATTERN)], ...] = ()
     retry_after_s: Annotated[int, Field(ge=1, le=3600)] = 2
+    # Operation: the twin's own AMS NetId, logging.
+    local_ams_net_id: Annotated[str | None, Field(pattern=NET_ID_PATTERN)] = None
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    access_log: bool = True
+    link_retry_max_s: Annotated[float, Field(gt=0, le=600)] = 5.0
+
+    @field_validator("machine_file")
+    @classmethod
+    def _shipped_machine(cls, value: Path) -> Path:
+        try:
+            return shipped_file("machines", value)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
 
     @classmethod
     def settings_customise_sources(
@@ -152,6 +169,8 @@ class TwinSettings(BaseSettings):
         sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
         config_file = os.environ.get("TWIN_CONFIG_FILE")
         if config_file:
+            if not Path(config_file).is_file():
+                raise ConfigError(f"TWIN_CONFIG_FILE={config_file}: no such file")
             sources.append(TomlConfigSettingsSource(settings_cls, toml_file=config_file))
         return tuple(sources)
 
@@ -172,5 +191,46 @@ class TwinSettings(BaseSettings):
 
 
 def load_settings(**overrides: Any) -> TwinSettings:
-    """Settings from the sources above, with ``overrides`` (field name -> value) on top."""
-    return TwinSettings(**overrides)
+    """Settings from the sources above, with ``overrides`` (field name -> value) on top.
+
+    Raises
+    ------
+    ConfigError
+        A setting that does not validate, named as the user set it: the environment variable
+        (``TWIN_PORT``), the key of the config file, or the command-line option; or a missing or
+        unreadable config file.
+    """
+    try:
+        return TwinSettings(**overrides)
+    except ValidationError as exc:
+        raise ConfigError(_settings_errors(exc, set(overrides))) from None
+    except ConfigError:
+        raise
+    except (OSError, ValueError) as exc:  # an unreadable or malformed TOML file
+        raise ConfigError(f"TWIN_CONFIG_FILE={os.environ.get('TWIN_CONFIG_FILE')}: {exc}") from None
+
+
+def _settings_errors(exc: ValidationError, overridden: set[str]) -> str:
+    """One line per error, naming where the bad value came from."""
+    config_file = os.environ.get("TWIN_CONFIG_FILE")
+    lines = []
+    for err in exc.errors():
+        loc = [str(p) for p in err["loc"]]
+        field = loc[0] if loc else ""
+        rest = "".join(f"[{p}]" if p.isdigit() else f".{p}" for p in loc[1:])
+        env = f"TWIN_{field.upper()}"
+        if field in overridden:
+            where = f"--{field.replace('_', '-')}"
+        elif env in os.environ:
+            where = f"{env}{rest}"
+        elif config_file:
+            where = f"{config_file}: key {field}{rest}"
+        else:
+            where = f"{field}{rest}"
+        message = err["msg"].removeprefix("Value error, ")
+        if err["type"] == "extra_forbidden":
+            message = "unknown setting"
+            if config_file and env not in os.environ:
+                where = f"{config_file}: key {field}"
+        lines.append(f"{where}: {message}")
+    return "invalid settings: " + "; ".join(lines)

@@ -142,6 +142,12 @@ def test_schemathesis_all_phases_all_checks_find_nothing(tmp_path: Path) -> None
     assert not figures.errors, "\n".join(figures.errors)
     assert not figures.failures, "\n".join(sorted(set(figures.failures))[:40])
     assert not [s for s in figures.statuses if s >= 500]
-    assert len(figures.operations) == 24  # every operation of the schema was called
+    declared = {
+        f"{method.upper()} {path}"
+        for path, item in app.openapi()["paths"].items()
+        for method in item
+        if method in ("get", "post", "put", "patch", "delete")
+    }
+    assert figures.operations == declared  # every operation of the schema was called
     assert set(figures.scenarios) == {"examples", "coverage", "fuzzing", "stateful"}
     assert figures.statuses[201] > 0  # uploads went through, and the stateful phase used them

@@ -21,6 +21,7 @@ from twin_server.services.errors import (
     UnauthorizedError,
     UnsupportedMediaTypeError,
 )
+from twin_server.services.health import HealthService
 from twin_server.services.jobs import JobService
 from twin_server.services.machines import MachineRegistry
 from twin_server.services.models import ImproveService, ModelService
@@ -86,6 +87,7 @@ JobsDep = Annotated[JobService, Depends(app_state("jobs"))]
 PlansDep = Annotated[PlanService, Depends(app_state("plans"))]
 ModelsDep = Annotated[ModelService, Depends(app_state("models"))]
 ImproveDep = Annotated[ImproveService, Depends(app_state("improve"))]
+HealthDep = Annotated[HealthService, Depends(app_state("health"))]
 
 
 def get_toolpath_service(

@@ -46,3 +46,12 @@ class InterpolationResult(BaseModel):
     machine: str
     summary: dict[str, Any]
     arrays: dict[str, Any] | None = None
+
+
+class HealthBody(BaseModel):
+    """A healthy server: 200 with this body; during a database outage 503 with ``ErrorBody``."""
+
+    status: str = Field(description="ok")
+    version: str = Field(description="contour-twin's version")
+    machines: int = Field(description="configured machines")
+    links_up: int = Field(description="machines whose controller link is up")

@@ -74,6 +74,15 @@ def _bytes_type(n: int) -> Any:
     return ctypes.c_ubyte * n
 
 
+def set_local_net_id(net_id: str) -> None:
+    """The twin's own AMS NetId, the one a PLC's route must name (pyads otherwise takes the
+    local IP of its first connection + ``.1.1``). Process-wide; before the first link opens."""
+    try:
+        pyads.set_local_address(net_id)
+    except (pyads.ADSError, ValueError, OSError) as exc:
+        raise LinkError(f"local AMS NetId {net_id}: {exc}") from None
+
+
 class ControllerLink:
     """One pyads connection to a controller that implements the contract.
 

@@ -12,9 +12,15 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 
 from shared.errors import ContourTwinError
+from shared.resources import data_dir
 
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
-MIGRATIONS_DIR = PROJECT_ROOT / "migrations"
+PACKAGE_DATA = Path(__file__).resolve().parents[1] / "_data"
+"""The wheel's copy of ``migrations/`` (setup.py); a checkout uses its top-level folder."""
+
+
+def migrations_dir() -> Path:
+    """The Alembic script directory: the installed package's copy or the checkout's."""
+    return data_dir("migrations", PACKAGE_DATA)
 
 
 class SchemaError(ContourTwinError, RuntimeError):
@@ -68,7 +74,7 @@ def make_engine(
 def alembic_config(url: str) -> Config:
     """Alembic configuration pointing at the project's migrations and ``url``."""
     cfg = Config()
-    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    cfg.set_main_option("script_location", str(migrations_dir()))
     cfg.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
     return cfg
 
@@ -80,16 +86,37 @@ def upgrade(url: str, revision: str = "head") -> None:
     command.upgrade(alembic_config(url), revision)
 
 
-def check_schema(engine: Engine) -> None:
-    """Raise :class:`SchemaError` unless the database is at the migrations' head."""
+def schema_revisions(engine: Engine) -> tuple[set[str], set[str]]:
+    """The database's current Alembic revisions and the code's heads."""
     url = engine.url.render_as_string(hide_password=False)
     script = ScriptDirectory.from_config(alembic_config(url))
-    heads = set(script.get_heads())
     with engine.connect() as conn:
         current = set(MigrationContext.configure(conn).get_current_heads())
+    return current, set(script.get_heads())
+
+
+def is_new_sqlite(url: str) -> bool:
+    """``url`` is a SQLite database without any table yet (no file, or an empty one)."""
+    if make_url(url).get_backend_name() != "sqlite":
+        return False
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            count = conn.exec_driver_sql("SELECT count(*) FROM sqlite_master").scalar()
+    finally:
+        engine.dispose()
+    return not count
+
+
+def check_schema(engine: Engine) -> None:
+    """Raise :class:`SchemaError` unless the database is at the migrations' head; the message
+    gives the exact command for this database."""
+    current, heads = schema_revisions(engine)
     if current != heads:
         have = ", ".join(sorted(current)) or "empty"
+        url = engine.url.render_as_string(hide_password=True)
         raise SchemaError(
             f"database schema is at {have}, the code needs {', '.join(sorted(heads))}: run "
-            f"`alembic upgrade head` (or `twin-server --migrate`) with TWIN_DATABASE_URL set"
+            f"`twin-server --migrate` once with the same settings (database {url}), or "
+            f"`TWIN_DATABASE_URL='{url}' alembic upgrade head` from a checkout"
         )

@@ -94,13 +94,18 @@ class MachineEntry:
 
 
 class StatusPoller(threading.Thread):
-    """Reads one machine's status every ``period_s``; reconnects after failures."""
+    """Reads one machine's status every ``period_s``; reconnects after failures, the attempts
+    spaced out from ``period_s`` doubling up to ``retry_max_s`` while the controller cannot be
+    reached (each attempt costs AdsLib a connect and a line on stderr)."""
 
-    def __init__(self, entry: MachineEntry, period_s: float, timeout_ms: int) -> None:
+    def __init__(
+        self, entry: MachineEntry, period_s: float, timeout_ms: int, retry_max_s: float = 5.0
+    ) -> None:
         super().__init__(name=f"status-{entry.config.id}", daemon=True)
         self._entry = entry
         self._period_s = period_s
         self._timeout_ms = timeout_ms
+        self._retry_max_s = max(retry_max_s, period_s)
         self._stop_event = threading.Event()
 
     def stop(self) -> None:
@@ -110,19 +115,26 @@ class StatusPoller(threading.Thread):
         link: ControllerLink | None = None
         entry = self._entry
         next_t = time.monotonic()
+        retry_s = self._period_s
         while not self._stop_event.is_set():
+            step_s = self._period_s
+            connecting = link is None
             try:
                 if link is None:
                     link = ControllerLink(entry.address, self._timeout_ms)
                     link.open()
                 doc = status_document(link.read_status())
                 self._publish(doc, None)
+                retry_s = self._period_s
             except ContourTwinError as exc:
                 if link is not None:
                     link.close()
                     link = None
                 self._publish(None, str(exc))
-            next_t += self._period_s
+                if connecting:  # a failed reconnect: wait longer before the next one
+                    step_s = retry_s
+                    retry_s = min(retry_s * 2.0, self._retry_max_s)
+            next_t += step_s
             delay = next_t - time.monotonic()
             if delay < 0:  # fell behind (reconnect timeouts): re-anchor instead of bursting
                 next_t = time.monotonic()
@@ -149,7 +161,12 @@ class MachineRegistry:
     """All configured machines, by id."""
 
     def __init__(
-        self, configs: tuple[MachineConfig, ...], poll_s: float, stale_s: float, timeout_ms: int
+        self,
+        configs: tuple[MachineConfig, ...],
+        poll_s: float,
+        stale_s: float,
+        timeout_ms: int,
+        retry_max_s: float = 5.0,
     ) -> None:
         self._entries: dict[str, MachineEntry] = {}
         for cfg in configs:
@@ -157,12 +174,13 @@ class MachineRegistry:
         self._poll_s = poll_s
         self.stale_s = stale_s
         self._timeout_ms = timeout_ms
+        self._retry_max_s = retry_max_s
         self._pollers: list[StatusPoller] = []
         self._lock = threading.Lock()
 
     def start(self) -> None:
         for entry in self._entries.values():
-            poller = StatusPoller(entry, self._poll_s, self._timeout_ms)
+            poller = StatusPoller(entry, self._poll_s, self._timeout_ms, self._retry_max_s)
             poller.start()
             self._pollers.append(poller)
 

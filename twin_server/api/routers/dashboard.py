@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from fastapi import APIRouter, Request
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, Response
 
 from twin_server.services.errors import NotFoundError
@@ -19,7 +20,13 @@ router = APIRouter(tags=["dashboard"], include_in_schema=False)
 
 STATIC_DIR = Path(__file__).resolve().parents[2] / "dashboard" / "static"
 VENDOR_DIR = STATIC_DIR / "vendor"
-VENDOR_FILES = ("uPlot.iife.min.js", "uPlot.min.css", "plotly.min.js")
+VENDOR_FILES = (
+    "uPlot.iife.min.js",
+    "uPlot.min.css",
+    "plotly.min.js",
+    "swagger-ui-bundle.js",
+    "swagger-ui.css",
+)
 """What scripts/build-dashboard puts into ``static/vendor/``."""
 
 MEDIA_TYPES = {
@@ -39,6 +46,19 @@ CSP = (
     "base-uri 'self'; form-action 'self'; frame-ancestors 'none'"
 )
 HEADERS = {"Content-Security-Policy": CSP, "Cache-Control": "no-cache"}
+
+
+@router.api_route("/docs", methods=["GET", "HEAD"], summary="The API docs (Swagger UI)")
+def api_docs(request: Request) -> Response:
+    """Swagger UI from this server's own copy (``static/vendor``), so that the docs work on a
+    shop-floor network without internet access."""
+    return get_swagger_ui_html(
+        openapi_url=request.app.openapi_url or "/openapi.json",
+        title=f"{request.app.title}: API",
+        swagger_js_url="/static/vendor/swagger-ui-bundle.js",
+        swagger_css_url="/static/vendor/swagger-ui.css",
+        swagger_favicon_url="/static/favicon.svg",
+    )
 
 
 @router.api_route("/", methods=["GET", "HEAD"], summary="The dashboard page")
