@@ -18,6 +18,7 @@ from twin_server.toolpath import (
     load_toolpath,
     read_g01,
 )
+from twin_server.toolpath.fit import DEFAULT_CHORD_DEVIATION_M
 from twin_server.toolpath.model import span_samples
 
 
@@ -119,7 +120,9 @@ N80 M30
     assert_allclose(toolpath.path.orientation([1.0])[0], expected, atol=1e-9)
     # The corners are interpolated exactly, the straight edges are not: the report says how far.
     assert fit.tip_error_max_m <= 1e-6
-    assert fit.chord_midpoint_deviation_max_m > 1e-4
+    # The corners of this sparse polygon are kept within the chord tolerance by adding chord
+    # midpoints (the plain interpolating spline left the moves by 0.1-1 mm).
+    assert 0 < fit.chord_midpoint_deviation_max_m <= 50e-6 and fit.chord_points_added > 0
 
 
 def test_three_axis_program_keeps_the_tool_vertical() -> None:
@@ -186,3 +189,18 @@ def test_malformed_programs_are_rejected_with_their_line(
 def test_programs_without_a_path(program: str, phrase: str) -> None:
     with pytest.raises(ToolpathError, match=phrase):
         read_g01(program)
+
+
+def test_corners_stay_within_the_chord_tolerance_or_are_refused_with_their_line() -> None:
+    program = "G90 G21\nG01 X0 Y0 Z0 A0 C0 F600\nX10\nX20 Y5\nX30 Y5\nX40 Y0\n"
+    path = read_g01(program)
+    fit = path.fit
+    assert fit is not None and fit.n_points == 5
+    assert fit.chord_midpoint_deviation_max_m <= DEFAULT_CHORD_DEVIATION_M
+    tight = GcodeOptions(chord_deviation_max_m=1e-9)
+    with pytest.raises(ToolpathError) as exc:
+        read_g01(program, options=tight)
+    message = str(exc.value)
+    assert message.startswith("line ") and "chord tolerance 1e-06 mm" in message
+    with pytest.raises(ToolpathError, match="chord_deviation_max_m"):
+        GcodeOptions(chord_deviation_max_m=0.0)

@@ -28,6 +28,10 @@ DEFAULT_TIP_TOLERANCE_M = 1e-6
 """Default largest tool-tip fit error at the programmed points: 1 µm."""
 DEFAULT_ORIENTATION_TOLERANCE_RAD = 1e-4
 """Default largest orientation fit error: 0.1 mrad (0.0057 deg, a 7.5 µm pivot shift at 75 mm)."""
+DEFAULT_CHORD_DEVIATION_M = 50e-6
+"""Largest distance a smoothed G01 path may leave a programmed straight move (at its middle),
+m: 50 µm, the order of a finishing CAM tolerance. A polygon with sharp corners (a roughing
+program, a pocket outline) exceeds it and is refused rather than silently rounded off."""
 REORIENTATION_LENGTH_M_PER_RAD = 0.01
 """In the parameterisation of a polyline, 1 rad of re-orientation counts as 10 mm of tip travel, so
 moves that only turn the tool still get a parameter interval."""
@@ -133,6 +137,7 @@ def fit_poses(
     fitted = spline(u)
     u_mid = 0.5 * (u[:-1] + u[1:])
     chord_mid = 0.5 * (tips_m[:-1] + tips_m[1:])
+    chord_dev = np.linalg.norm(tip(u_mid) - chord_mid, axis=1)
     report = FitReport(
         n_points=m,
         n_control_points=coef.shape[0],
@@ -140,7 +145,8 @@ def fit_poses(
         orientation_tolerance_rad=orientation_tolerance_rad,
         tip_error_max_m=float(np.linalg.norm(fitted[:, :3] - tips_m, axis=1).max()),
         orientation_error_max_rad=float(angle_between_many(fitted[:, 3:], orientations).max()),
-        chord_midpoint_deviation_max_m=float(np.linalg.norm(tip(u_mid) - chord_mid, axis=1).max()),
+        chord_midpoint_deviation_max_m=float(chord_dev.max()),
+        chord_midpoint_deviation_segment=int(np.argmax(chord_dev)),
     )
     _check_report(report)
     return tip, ori, report

@@ -10,10 +10,13 @@ not part of the path.
 
 from __future__ import annotations
 
-import numpy as np
+from dataclasses import replace
 
-from shared.units import M_PER_MM
-from twin_server.toolpath.fit import fit_poses
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.units import M_PER_MM, MM_PER_M
+from twin_server.toolpath.fit import fit_poses, parameterize
 from twin_server.toolpath.gcode import (
     ROTARY_WORDS,
     TIP_WORDS,
@@ -23,8 +26,10 @@ from twin_server.toolpath.gcode import (
     lex,
     line_error,
 )
-from twin_server.toolpath.model import Toolpath
-from twin_server.toolpath.nurbs import DualNurbsPath, OrientationForm, ToolpathError
+from twin_server.toolpath.model import FitReport, Toolpath
+from twin_server.toolpath.nurbs import DualNurbsPath, Nurbs, OrientationForm, ToolpathError
+
+Array = NDArray[np.float64]
 
 _KIND_NAMES = {"ac": "A/C", "vector": "I J K"}
 _TCP_KIND = {"G43.4": "ac", "G43.5": "vector"}
@@ -156,11 +161,63 @@ def read_g01(
     )
     if np.count_nonzero(keep) < 2:
         raise ToolpathError("the program has fewer than two distinct cutting poses")
-    tip, ori, report = fit_poses(
-        tips_m[keep],
-        orientations[keep],
-        tip_tolerance_m=opts.tip_tolerance_m,
-        orientation_tolerance_rad=opts.orientation_tolerance_rad,
+    tip, ori, report = _fit_within_chords(
+        tips_m[keep], orientations[keep], [ln for ln, k in zip(lines, keep, strict=True) if k], opts
     )
     path = DualNurbsPath(tip, ori, OrientationForm.VECTOR, modal.feed_m_per_s)
     return Toolpath(name=name, path=path, fit=report)
+
+
+def _distance_to_moves(points: Array, tips: Array) -> Array:
+    """Distance ``(m - 1,)`` of ``points[i]`` from the straight move ``tips[i] -> tips[i + 1]``
+    (to the segment, not to its midpoint: moving along the move is no deviation)."""
+    a = tips[:-1]
+    d = tips[1:] - a
+    length2 = np.einsum("ij,ij->i", d, d)
+    t = np.clip(np.einsum("ij,ij->i", points - a, d) / np.where(length2 > 0, length2, 1.0), 0, 1)
+    return np.linalg.norm(points - (a + t[:, None] * d), axis=1)
+
+
+CHORD_REFINEMENT_ROUNDS = 8
+"""Rounds of adding chord midpoints where the smoothed path leaves a straight move (each round
+halves the spacing next to a corner, so its overshoot shrinks about geometrically)."""
+
+
+def _fit_within_chords(
+    tips_m: Array,
+    orientations: Array,
+    lines: list[int],
+    opts: GcodeOptions,
+) -> tuple[Nurbs, Nurbs, FitReport]:
+    """Fit the poses so that the curve stays within ``opts.chord_deviation_max_m`` of every
+    programmed straight move: where it leaves one by more (the spline rounding a corner), the
+    move's midpoint becomes a fitted point and the fit is repeated, as a CNC's corner blending
+    keeps within its tolerance. Refused with the move's lines when that does not converge."""
+    tips, oris, src = tips_m, orientations, np.asarray(lines)
+    for _ in range(CHORD_REFINEMENT_ROUNDS + 1):
+        tip, ori, report = fit_poses(
+            tips,
+            oris,
+            tip_tolerance_m=opts.tip_tolerance_m,
+            orientation_tolerance_rad=opts.orientation_tolerance_rad,
+        )
+        u = parameterize(tips, oris)
+        mid_tips = 0.5 * (tips[:-1] + tips[1:])
+        deviation = _distance_to_moves(tip(0.5 * (u[:-1] + u[1:])), tips)
+        bad = np.flatnonzero(deviation > opts.chord_deviation_max_m)
+        if bad.size == 0:
+            added = len(tips) - len(tips_m)
+            return tip, ori, replace(report, n_points=len(tips_m), chord_points_added=added)
+        mid_oris = oris[bad] + oris[bad + 1]
+        mid_oris /= np.linalg.norm(mid_oris, axis=1)[:, None]
+        tips = np.insert(tips, bad + 1, mid_tips[bad], axis=0)
+        oris = np.insert(oris, bad + 1, mid_oris, axis=0)
+        src = np.insert(src, bad + 1, src[bad + 1])
+    worst = int(np.argmax(deviation))
+    raise line_error(
+        int(src[worst + 1]),
+        f"the smoothed path leaves the straight move ending here by "
+        f"{deviation[worst] * MM_PER_M:.4g} mm, more than the chord tolerance "
+        f"{opts.chord_deviation_max_m * MM_PER_M:.4g} mm after {CHORD_REFINEMENT_ROUNDS} "
+        "refinements: program the corner with more points, or raise chord_tolerance_mm",
+    )

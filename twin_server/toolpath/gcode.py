@@ -20,7 +20,11 @@ from numpy.typing import NDArray
 
 from shared.kinematics import AcHeadKinematics
 from shared.units import M_PER_S_PER_MM_PER_MIN, RAD_PER_DEG
-from twin_server.toolpath.fit import DEFAULT_ORIENTATION_TOLERANCE_RAD, DEFAULT_TIP_TOLERANCE_M
+from twin_server.toolpath.fit import (
+    DEFAULT_CHORD_DEVIATION_M,
+    DEFAULT_ORIENTATION_TOLERANCE_RAD,
+    DEFAULT_TIP_TOLERANCE_M,
+)
 from twin_server.toolpath.nurbs import ToolpathError
 
 Array = NDArray[np.float64]
@@ -136,15 +140,19 @@ class GcodeOptions:
         Largest tool-tip error of a G01 fit at the programmed points, m.
     orientation_tolerance_rad : float
         Largest orientation error of a fit (G01, or G06.2 with A/C), rad.
+    chord_deviation_max_m : float
+        Largest distance the smoothed G01 path may leave a programmed straight move, m
+        (measured at the move's middle); more is refused with the move's lines.
     """
 
     kinematics: AcHeadKinematics | None = None
     vector_convention: VectorConvention = VectorConvention.TIP_TO_PIVOT
     tip_tolerance_m: float = DEFAULT_TIP_TOLERANCE_M
     orientation_tolerance_rad: float = DEFAULT_ORIENTATION_TOLERANCE_RAD
+    chord_deviation_max_m: float = DEFAULT_CHORD_DEVIATION_M
 
     def __post_init__(self) -> None:
-        for name in ("tip_tolerance_m", "orientation_tolerance_rad"):
+        for name in ("tip_tolerance_m", "orientation_tolerance_rad", "chord_deviation_max_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ToolpathError(f"{name}: expected a finite value > 0, got {value!r}")

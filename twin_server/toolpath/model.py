@@ -85,7 +85,14 @@ class FitReport:
     chord_midpoint_deviation_max_m : float
         Largest distance between the midpoint of a programmed straight move and the curve at the
         middle of its parameter interval, m: how far the smooth curve leaves the polyline between
-        the points (information, not checked against the tolerance). 0 where not applicable.
+        the points; a G01 import refuses more than ``GcodeOptions.chord_deviation_max_m``.
+        0 where not applicable.
+    chord_midpoint_deviation_segment : int
+        Index of the move (between fitted poses ``i`` and ``i + 1``) where that largest
+        deviation is; -1 where not applicable.
+    chord_points_added : int
+        Points added on the programmed straight moves (their midpoints) so that the curve keeps
+        within the chord tolerance at corners; ``n_points`` counts the programmed ones.
     """
 
     n_points: int
@@ -95,6 +102,8 @@ class FitReport:
     tip_error_max_m: float
     orientation_error_max_rad: float
     chord_midpoint_deviation_max_m: float = 0.0
+    chord_midpoint_deviation_segment: int = -1
+    chord_points_added: int = 0
 
 
 @dataclass(frozen=True, eq=False)

@@ -149,6 +149,7 @@ class FitDocument(_Document):
     tip_error_max_mm: float
     orientation_error_max_deg: float
     chord_midpoint_deviation_max_mm: float
+    chord_points_added: int = 0
 
 
 class SummaryDocument(_Document):
@@ -336,6 +337,7 @@ def fit_to_document(fit: FitReport) -> FitDocument:
         tip_error_max_mm=fit.tip_error_max_m * MM_PER_M,
         orientation_error_max_deg=math.degrees(fit.orientation_error_max_rad),
         chord_midpoint_deviation_max_mm=fit.chord_midpoint_deviation_max_m * MM_PER_M,
+        chord_points_added=fit.chord_points_added,
     )
 
 

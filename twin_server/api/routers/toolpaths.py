@@ -13,7 +13,11 @@ from twin_server.api.errors import ErrorBody
 from twin_server.api.schemas import InterpolationResult, ToolpathDetail, ToolpathItem
 from twin_server.repositories.toolpaths import ToolpathRecord
 from twin_server.services.interpolation import interpolation_npz
-from twin_server.toolpath.fit import DEFAULT_ORIENTATION_TOLERANCE_RAD, DEFAULT_TIP_TOLERANCE_M
+from twin_server.toolpath.fit import (
+    DEFAULT_CHORD_DEVIATION_M,
+    DEFAULT_ORIENTATION_TOLERANCE_RAD,
+    DEFAULT_TIP_TOLERANCE_M,
+)
 from twin_server.toolpath.gcode import GcodeOptions, VectorConvention
 from twin_server.toolpath.loader import ToolpathFormat
 from twin_server.toolpath.schema import NAME_PATTERN
@@ -95,6 +99,14 @@ def create_toolpath(
         float,
         Query(ge=1e-6, le=5, description="G01 and G06.2 A/C fit: largest orientation error, deg"),
     ] = DEFAULT_ORIENTATION_TOLERANCE_RAD * DEG_PER_RAD,
+    chord_tolerance_mm: Annotated[
+        float,
+        Query(
+            ge=1e-4,
+            le=10,
+            description="G01: largest distance of the smoothed path from a programmed move, mm",
+        ),
+    ] = DEFAULT_CHORD_DEVIATION_M * MM_PER_M,
 ) -> ToolpathItem:
     """Parse and store a toolpath; answers its id and summary. Nothing is stored on error."""
     fmt = format
@@ -107,6 +119,7 @@ def create_toolpath(
         vector_convention=vector_convention,
         tip_tolerance_m=tolerance_mm * M_PER_MM,
         orientation_tolerance_rad=orientation_tolerance_deg * RAD_PER_DEG,
+        chord_deviation_max_m=chord_tolerance_mm * M_PER_MM,
     )
     record = service.create(upload.text, fmt, name=name, options=options)
     response.headers["Location"] = str(request.url_for("get_toolpath", toolpath_id=record["id"]))
