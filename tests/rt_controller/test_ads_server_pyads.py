@@ -38,6 +38,8 @@ from shared.ads_contract import (
     symbol,
 )
 
+pytestmark = pytest.mark.e2e  # starts processes (rt-controller, twin-server)
+
 NET_ID = "10.51.0.1.1.1"
 E = AdsErrorCode
 COMMANDS = symbol("GVL_Twin.aCommands")

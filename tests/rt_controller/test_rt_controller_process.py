@@ -48,6 +48,8 @@ from shared.ads_contract import (
 )
 from shared.machine import Machine, PlantSpec
 
+pytestmark = pytest.mark.e2e  # starts processes (rt-controller, twin-server)
+
 ROOT = Path(__file__).resolve().parents[2]
 _NET_IDS = itertools.count(1)
 MACHINE = ROOT / "machines" / "well_damped_ac_head.toml"

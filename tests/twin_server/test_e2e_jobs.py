@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from conftest import free_port, fresh_postgres_database  # the suite's process fixtures
 
+pytestmark = pytest.mark.e2e  # starts processes (rt-controller, twin-server)
+
 ROOT = Path(__file__).resolve().parents[2]
 S_CURVE = (ROOT / "twin_server" / "toolpath" / "standard" / "s-curve.json").read_bytes()
 TERMINAL = ("done", "failed", "cancelled")

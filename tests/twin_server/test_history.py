@@ -40,7 +40,7 @@ def seed_job(eng: Engine) -> None:
         )
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.e2e)])
 def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'history.sqlite'}"
@@ -105,6 +105,7 @@ def test_corrupt_row_detected_when_read(engine: Engine) -> None:
         store.query("j1")
 
 
+@pytest.mark.e2e
 def test_writer_buffers_while_postgres_is_down_and_loses_nothing(
     tmp_path: Path, repo_root: Path
 ) -> None:

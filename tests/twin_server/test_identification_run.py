@@ -14,6 +14,8 @@ from shared.axes import Axis
 from shared.machine_file import load_machine, load_plant
 from twin_server.identification.closed_loop import emulator, upload_toolpath
 
+pytestmark = pytest.mark.e2e  # starts processes (rt-controller, twin-server)
+
 ROOT = Path(__file__).resolve().parents[2]
 MACHINE_FILE = ROOT / "machines" / "well_damped_ac_head.toml"
 PLANT = ROOT / "plants" / "mismatch_noisy.toml"

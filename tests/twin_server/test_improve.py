@@ -24,6 +24,8 @@ from twin_server.identification.closed_loop import (
     run_summary,
 )
 
+pytestmark = pytest.mark.e2e  # starts processes (rt-controller, twin-server)
+
 ROOT = Path(__file__).resolve().parents[2]
 MACHINE_FILE = ROOT / "machines" / "well_damped_ac_head.toml"
 PLANT = ROOT / "plants" / "mismatch.toml"
