@@ -37,7 +37,7 @@ import pyads
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from shared.ads_contract import COMMAND_DTYPE, INDEX_GROUP_PLC_MEMORY, symbol  # noqa: E402
+from shared.ads_contract import COMMAND_DTYPE, INDEXGROUP_DATA, symbol  # noqa: E402
 
 OUR_NET_ID = "127.0.0.1.1.1"
 TESTSERVER_NET_ID = "10.99.0.1.1.1"
@@ -166,24 +166,24 @@ def main() -> int:
         for _ in range(args.repeats):
             s = args.seconds
             results["read"].append(
-                rate(lambda: plc.read(INDEX_GROUP_PLC_MEMORY, HEARTBEAT, pyads.PLCTYPE_UDINT), s)
+                rate(lambda: plc.read(INDEXGROUP_DATA, HEARTBEAT, pyads.PLCTYPE_UDINT), s)
             )
             results["ts_read"].append(
-                rate(lambda: ref.read(INDEX_GROUP_PLC_MEMORY, HEARTBEAT, pyads.PLCTYPE_UDINT), s)
+                rate(lambda: ref.read(INDEXGROUP_DATA, HEARTBEAT, pyads.PLCTYPE_UDINT), s)
             )
             results["state"].append(rate(plc.read_state, s))
             results["ts_state"].append(rate(ref.read_state, s))
             results["block"].append(
                 block_mb
                 * rate(
-                    lambda: plc.read(INDEX_GROUP_PLC_MEMORY, COMMANDS, block, return_ctypes=True),
+                    lambda: plc.read(INDEXGROUP_DATA, COMMANDS, block, return_ctypes=True),
                     s,
                 )
             )
             results["ts_block"].append(
                 block_mb
                 * rate(
-                    lambda: ref.read(INDEX_GROUP_PLC_MEMORY, COMMANDS, block, return_ctypes=True),
+                    lambda: ref.read(INDEXGROUP_DATA, COMMANDS, block, return_ctypes=True),
                     s,
                 )
             )

@@ -48,7 +48,7 @@ from shared.ads_contract import (  # noqa: E402
     COMMAND_CAPACITY,
     COMMAND_DTYPE,
     CONTROL_DTYPE,
-    INDEX_GROUP_PLC_MEMORY,
+    INDEXGROUP_DATA,
     PARAMS_DTYPE,
     SAMPLE_DTYPE,
     ControlCommand,
@@ -160,9 +160,9 @@ def hammer_ads(host: str, port: int, net_id: str, rate: float) -> None:
     k = 0
     while not stop:
         if k % 2:
-            plc.read(INDEX_GROUP_PLC_MEMORY, status.offset, st_type, return_ctypes=True)
+            plc.read(INDEXGROUP_DATA, status.offset, st_type, return_ctypes=True)
         else:
-            plc.read(INDEX_GROUP_PLC_MEMORY, samples.offset, blk_type, return_ctypes=True)
+            plc.read(INDEXGROUP_DATA, samples.offset, blk_type, return_ctypes=True)
         k += 1
         nxt += period
         delay = nxt - time.monotonic()

@@ -21,7 +21,7 @@ from __future__ import annotations
 import struct
 from multiprocessing import resource_tracker, shared_memory
 
-from shared.ads_contract import IMAGE_SIZE, ST_TWIN_STATUS, symbol
+from shared.ads_contract import IMAGE_SIZE, ST_TWIN_STATUS, SYM_STATUS, symbol
 from shared.errors import ContractError
 
 HEADER_SIZE = 64
@@ -30,7 +30,7 @@ _U64 = struct.Struct("<Q")
 _SEQ_OFFSET = 0
 LOOP_HEARTBEAT_OFFSET = 8
 SERVER_HEARTBEAT_OFFSET = 16
-_STATUS = symbol("GVL_Twin.stStatus")
+_STATUS = symbol(SYM_STATUS)
 _STATUS_START = HEADER_SIZE + _STATUS.offset
 _STATUS_END = _STATUS_START + ST_TWIN_STATUS.size
 SEQLOCK_MAX_RETRIES = 10_000

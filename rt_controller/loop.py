@@ -40,6 +40,15 @@ from shared.ads_contract import (
     ST_TWIN_PARAMS,
     ST_TWIN_SAMPLE,
     ST_TWIN_STATUS,
+    SYM_CMD_READ_INDEX,
+    SYM_CMD_WRITE_INDEX,
+    SYM_COMMANDS,
+    SYM_CONTROL,
+    SYM_HEARTBEAT,
+    SYM_PARAMS,
+    SYM_SAMPLE_READ_INDEX,
+    SYM_SAMPLE_WRITE_INDEX,
+    SYM_SAMPLES,
     CommandFlag,
     ControlCommand,
     LoopError,
@@ -195,20 +204,20 @@ class TwinLoop:
         self._w = image.image.cast("I")
         self._hdr = image.buf[0:64].cast("Q")
         self._hb_slot = LOOP_HEARTBEAT_OFFSET // 8
-        ctl = symbol("GVL_Twin.stControl").offset
+        ctl = symbol(SYM_CONTROL).offset
         self._i_ctl_cmd = (ctl + ST_TWIN_CONTROL.member("nCommand")[1]) // 4
         self._i_ctl_seq = (ctl + ST_TWIN_CONTROL.member("nSequence")[1]) // 4
-        prm = symbol("GVL_Twin.stParams").offset
+        prm = symbol(SYM_PARAMS).offset
         self._i_kce = (prm + ST_TWIN_PARAMS.member("fKce")[1]) // 8
         self._i_du = (prm + ST_TWIN_PARAMS.member("fDuMax")[1]) // 8
         self._i_wd = (prm + ST_TWIN_PARAMS.member("fWatchdog_s")[1]) // 8
         self._b_fb = prm + ST_TWIN_PARAMS.member("bFeedback")[1]
-        self._i_hb = _index("GVL_Twin.nHeartbeat", 4)
-        self._i_cmd_write = _index("GVL_Twin.nCmdWriteIndex", 8)
-        self._i_cmd_read = _index("GVL_Twin.nCmdReadIndex", 8)
-        self._i_smp_write = _index("GVL_Twin.nSampleWriteIndex", 8)
-        self._i_smp_read = _index("GVL_Twin.nSampleReadIndex", 8)
-        self._cmd_d0 = _index("GVL_Twin.aCommands", 8)
+        self._i_hb = _index(SYM_HEARTBEAT, 4)
+        self._i_cmd_write = _index(SYM_CMD_WRITE_INDEX, 8)
+        self._i_cmd_read = _index(SYM_CMD_READ_INDEX, 8)
+        self._i_smp_write = _index(SYM_SAMPLE_WRITE_INDEX, 8)
+        self._i_smp_read = _index(SYM_SAMPLE_READ_INDEX, 8)
+        self._cmd_d0 = _index(SYM_COMMANDS, 8)
         self._cmd_rec = ST_TWIN_COMMAND.size // 8
         self._cmd_cap = COMMAND_CAPACITY
         c = ST_TWIN_COMMAND
@@ -221,7 +230,7 @@ class TwinLoop:
         self._c_flags = _member_index(c, "nFlags", 4)
         if self._c_tip + 3 != self._c_ori:
             raise ContractError("fTipRef and fOriRef must be adjacent")
-        self._smp_d0 = _index("GVL_Twin.aSamples", 8)
+        self._smp_d0 = _index(SYM_SAMPLES, 8)
         self._smp_rec = ST_TWIN_SAMPLE.size // 8
         self._smp_cap = SAMPLE_CAPACITY
         s = ST_TWIN_SAMPLE

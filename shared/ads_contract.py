@@ -21,10 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from shared.ads_numbers import ADST_BIGTYPE
+from shared.ads_numbers import INDEXGROUP_DATA as INDEXGROUP_DATA  # where every symbol lives
 from shared.axes import N_AXES
 from shared.errors import ContractError
 
-INDEX_GROUP_PLC_MEMORY = 0x4040
 COMMAND_CAPACITY = 4096
 """Records in the command ring: 8.19 s at 2 ms."""
 SAMPLE_CAPACITY = 4096
@@ -59,9 +60,6 @@ BOOL = BaseType("BOOL", 1, 33, "?", "?")
 def string_type(length: int) -> BaseType:
     """``STRING(length)``: ``length`` characters plus the terminating NUL."""
     return BaseType(f"STRING({length})", length + 1, 30, f"{length + 1}s", f"S{length + 1}")
-
-
-ADST_BIGTYPE = 65
 
 
 @dataclass(frozen=True, slots=True)
@@ -364,6 +362,19 @@ STRUCT_TYPES: tuple[StructType, ...] = (
 
 
 # ---------------------------------------------------------------------------- symbols
+# The contract's symbol names, spelled once: call sites use these, never string literals.
+SYM_STATUS = "GVL_Twin.stStatus"
+SYM_CONTROL = "GVL_Twin.stControl"
+SYM_PARAMS = "GVL_Twin.stParams"
+SYM_HEARTBEAT = "GVL_Twin.nHeartbeat"
+SYM_CMD_WRITE_INDEX = "GVL_Twin.nCmdWriteIndex"
+SYM_CMD_READ_INDEX = "GVL_Twin.nCmdReadIndex"
+SYM_SAMPLE_WRITE_INDEX = "GVL_Twin.nSampleWriteIndex"
+SYM_SAMPLE_READ_INDEX = "GVL_Twin.nSampleReadIndex"
+SYM_COMMANDS = "GVL_Twin.aCommands"
+SYM_SAMPLES = "GVL_Twin.aSamples"
+
+
 def _layout(symbols: list[Symbol]) -> tuple[Symbol, ...]:
     out = []
     offset = 0
@@ -376,42 +387,42 @@ def _layout(symbols: list[Symbol]) -> tuple[Symbol, ...]:
 
 SYMBOLS: tuple[Symbol, ...] = _layout(
     [
-        Symbol("GVL_Twin.stStatus", ST_TWIN_STATUS, comment="status, poll every 100 ms"),
-        Symbol("GVL_Twin.stControl", ST_TWIN_CONTROL, access=Access.CLIENT_WRITES),
-        Symbol("GVL_Twin.stParams", ST_TWIN_PARAMS, access=Access.CLIENT_WRITES),
+        Symbol(SYM_STATUS, ST_TWIN_STATUS, comment="status, poll every 100 ms"),
+        Symbol(SYM_CONTROL, ST_TWIN_CONTROL, access=Access.CLIENT_WRITES),
+        Symbol(SYM_PARAMS, ST_TWIN_PARAMS, access=Access.CLIENT_WRITES),
         Symbol(
-            "GVL_Twin.nHeartbeat",
+            SYM_HEARTBEAT,
             UDINT,
             access=Access.CLIENT_WRITES,
             comment="the client changes it at least every fWatchdog_s / 2 while a run is active",
         ),
         Symbol(
-            "GVL_Twin.nCmdWriteIndex",
+            SYM_CMD_WRITE_INDEX,
             ULINT,
             access=Access.CLIENT_WRITES,
             comment="records written so far (monotonic); write records first, then this",
         ),
         Symbol(
-            "GVL_Twin.nCmdReadIndex",
+            SYM_CMD_READ_INDEX,
             ULINT,
             comment="records consumed so far (monotonic); ring slot = index mod capacity",
         ),
-        Symbol("GVL_Twin.nSampleWriteIndex", ULINT, comment="samples published so far (monotonic)"),
+        Symbol(SYM_SAMPLE_WRITE_INDEX, ULINT, comment="samples published so far (monotonic)"),
         Symbol(
-            "GVL_Twin.nSampleReadIndex",
+            SYM_SAMPLE_READ_INDEX,
             ULINT,
             access=Access.CLIENT_WRITES,
             comment="samples the client has read; overwriting unread ones counts in nSamplesLost",
         ),
         Symbol(
-            "GVL_Twin.aCommands",
+            SYM_COMMANDS,
             ST_TWIN_COMMAND,
             COMMAND_CAPACITY,
             Access.CLIENT_WRITES,
             "command ring: record i goes to slot i mod capacity",
         ),
         Symbol(
-            "GVL_Twin.aSamples",
+            SYM_SAMPLES,
             ST_TWIN_SAMPLE,
             SAMPLE_CAPACITY,
             comment="sample ring: sample i is in slot i mod capacity",

@@ -13,9 +13,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import settings as hypothesis_settings
 
 from shared.machine import Machine, PlantSpec
 from shared.machine_file import load_machine, load_plant
+
+# CI runs the property tests on the same examples every time (a red build says what changed,
+# not what the dice found); locally they explore, and failures are replayed from the database.
+hypothesis_settings.register_profile("ci", derandomize=True, database=None)
+if os.environ.get("CI") == "true":
+    hypothesis_settings.load_profile("ci")
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -8,6 +8,16 @@ from __future__ import annotations
 
 from enum import IntEnum
 
+# The numbers the twin's client uses too are defined once, in shared; re-exported here.
+from shared.ads_numbers import ADSIGRP_SUMUP_READ as ADSIGRP_SUMUP_READ
+from shared.ads_numbers import ADSIGRP_SUMUP_READWRITE as ADSIGRP_SUMUP_READWRITE
+from shared.ads_numbers import ADSIGRP_SUMUP_WRITE as ADSIGRP_SUMUP_WRITE
+from shared.ads_numbers import ADST_BIGTYPE as ADST_BIGTYPE
+from shared.ads_numbers import AMS_TCP_PORT as AMS_TCP_PORT
+from shared.ads_numbers import INDEXGROUP_DATA as INDEXGROUP_DATA
+from shared.ads_numbers import MAX_ADS_SUB_COMMANDS as MAX_ADS_SUB_COMMANDS
+from shared.ads_numbers import PORT_TC3PLC1 as PORT_TC3PLC1
+
 # --- reserved index groups (pyads.constants, TcAdsDef.h) -------------------------------------
 ADSIGRP_SYM_HNDBYNAME = 0xF003
 ADSIGRP_SYM_VALBYNAME = 0xF004
@@ -21,24 +31,13 @@ ADSIGRP_SYM_DT_UPLOAD = 0xF00E
 ADSIGRP_SYM_UPLOADINFO2 = 0xF00F
 # Not in pyads 3.6.0; name and value from Beckhoff's TcAdsDef.h.
 ADSIGRP_SYM_DT_INFOBYNAMEEX = 0xF011
-ADSIGRP_SUMUP_READ = 0xF080
-ADSIGRP_SUMUP_WRITE = 0xF081
-# Not in pyads 3.6.0; name and value from Beckhoff's AdsDef.h.
-ADSIGRP_SUMUP_READWRITE = 0xF082
 ADSIGRP_DEVICE_DATA = 0xF100
 ADSIOFFS_DEVDATA_ADSSTATE = 0x0000
 ADSIOFFS_DEVDATA_DEVSTATE = 0x0002
-#: PLC data area; index offset = byte offset (pyads ``INDEXGROUP_DATA``).
-INDEXGROUP_DATA = 0x4040
 
-#: pyads/Beckhoff limit on sub-commands in one sum request (0xF080..0xF082).
-MAX_ADS_SUB_COMMANDS = 500
 
 # --- AMS ports and the TCP port -----------------------------------------------------------
-PORT_TC3PLC1 = 851
 PORT_SYSTEMSERVICE = 10000
-#: TCP port of the AMS router (AdsDef.h ``ADS_TCP_SERVER_PORT`` = 0xBF02).
-AMS_TCP_PORT = 48898
 
 # --- AMS header state flags ---------------------------------------------------------------
 ADSSTATEFLAG_REQRESP = 0x0001
@@ -65,7 +64,6 @@ ADST_STRING = 30
 ADST_WSTRING = 31
 ADST_REAL80 = 32
 ADST_BIT = 33
-ADST_BIGTYPE = 65
 
 # --- notification transmission modes (pyads ``ADSTRANS_*``) --------------------------------
 ADSTRANS_NOTRANS = 0

@@ -79,7 +79,7 @@ from rt_controller.ads.constants import (
 from rt_controller.ads.notifications import ClientNotifications, Notifier
 from rt_controller.ads.symbols import DEFAULT_MAX_HANDLES, SYMBOL_VERSION, HandleTable, PlcMemory
 from rt_controller.image import SERVER_HEARTBEAT_OFFSET
-from shared.ads_contract import INDEX_GROUP_PLC_MEMORY
+from shared.ads_contract import INDEXGROUP_DATA
 from shared.errors import ProtocolError
 
 __all__ = [
@@ -310,7 +310,7 @@ class Dispatcher:
                     group, offset, length = unpack_index_head(packet, AMS_HEADER_SIZE)
                     end = offset + length
                     if (
-                        group == INDEX_GROUP_PLC_MEMORY
+                        group == INDEXGROUP_DATA
                         and end <= self._image_size
                         and length <= _FAST_READ_BYTES
                         and (offset >= self._status_end or end <= self._status_start)
@@ -500,7 +500,7 @@ class Dispatcher:
         image_offset = 0
         if length == 0:
             code = _BAD_SIZE
-        elif group == INDEX_GROUP_PLC_MEMORY:
+        elif group == INDEXGROUP_DATA:
             code = self.memory.table.check_range(offset, length)
             image_offset = offset
             seqlocked = self.memory.overlaps_status(offset, length)

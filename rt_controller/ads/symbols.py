@@ -53,9 +53,10 @@ from rt_controller.ads.constants import (
 from rt_controller.image import ProcessImage
 from shared.ads_contract import (
     IMAGE_SIZE,
-    INDEX_GROUP_PLC_MEMORY,
+    INDEXGROUP_DATA,
     ST_TWIN_STATUS,
     STRUCT_TYPES,
+    SYM_STATUS,
     SYMBOLS,
     Access,
     BaseType,
@@ -110,7 +111,7 @@ _UPLOAD_INFO2 = struct.Struct("<16I")
 _UPLOAD_INFO = struct.Struct("<II")
 _EMPTY = b""
 
-_STATUS = symbol("GVL_Twin.stStatus")
+_STATUS = symbol(SYM_STATUS)
 _STATUS_START = _STATUS.offset
 _STATUS_END = _STATUS.offset + ST_TWIN_STATUS.size
 
@@ -184,7 +185,7 @@ def _make_info(
         AdsSymbolEntry(
             name=name,
             type_name=type_name,
-            index_group=INDEX_GROUP_PLC_MEMORY,
+            index_group=INDEXGROUP_DATA,
             index_offset=offset,
             size=size,
             data_type=_ads_type(type_),
@@ -289,7 +290,7 @@ class SymbolTable:
             AdsSymbolEntry(
                 name=s.name,
                 type_name=s.type_name,
-                index_group=INDEX_GROUP_PLC_MEMORY,
+                index_group=INDEXGROUP_DATA,
                 index_offset=s.offset,
                 size=s.size,
                 data_type=s.ads_type,
@@ -625,7 +626,7 @@ class PlcMemory:
     ) -> tuple[int, ReadableBuffer]:
         """ADS Read of ``length`` bytes at (``group``, ``offset``)."""
         table = self.table
-        if group == INDEX_GROUP_PLC_MEMORY:
+        if group == INDEXGROUP_DATA:
             code = table.check_range(offset, length)
             if code:
                 return code, _EMPTY
@@ -660,7 +661,7 @@ class PlcMemory:
 
     def write(self, handles: HandleTable, group: int, offset: int, data: ReadableBuffer) -> int:
         """ADS Write of ``data`` at (``group``, ``offset``)."""
-        if group == INDEX_GROUP_PLC_MEMORY:
+        if group == INDEXGROUP_DATA:
             code = self.table.check_write(offset, len(data))
             if code == _OK and data:
                 self._mem[offset : offset + len(data)] = data

@@ -49,11 +49,11 @@ from rt_controller.ads.server import AdsServerConfig
 from rt_controller.ads.symbols import PlcMemory, SymbolTable
 from rt_controller.image import ProcessImage
 from rt_controller.settings import RtSettings
-from shared.ads_contract import IMAGE_SIZE, INDEX_GROUP_PLC_MEMORY, symbol
+from shared.ads_contract import IMAGE_SIZE, INDEXGROUP_DATA, symbol
 from shared.errors import ConfigError
 
 E = AdsErrorCode
-PLC = INDEX_GROUP_PLC_MEMORY
+PLC = INDEXGROUP_DATA
 MS = 1_000_000
 HEARTBEAT = symbol("GVL_Twin.nHeartbeat")
 ROOT = Path(__file__).resolve().parents[2]

@@ -54,7 +54,7 @@ from rt_controller.ads.dispatch import (
 from rt_controller.ads.notifications import Notifier
 from rt_controller.ads.symbols import NATURAL_SIZE, PlcMemory, SymbolTable
 from rt_controller.image import SERVER_HEARTBEAT_OFFSET, ProcessImage
-from shared.ads_contract import IMAGE_SIZE, INDEX_GROUP_PLC_MEMORY, symbol
+from shared.ads_contract import IMAGE_SIZE, INDEXGROUP_DATA, symbol
 
 FUZZ = settings(
     max_examples=400,
@@ -64,7 +64,7 @@ FUZZ = settings(
     suppress_health_check=[HealthCheck.function_scoped_fixture],
 )
 E = AdsErrorCode
-PLC = INDEX_GROUP_PLC_MEMORY
+PLC = INDEXGROUP_DATA
 HEARTBEAT = symbol("GVL_Twin.nHeartbeat")
 CMD_READ_INDEX = symbol("GVL_Twin.nCmdReadIndex")
 COMMANDS = symbol("GVL_Twin.aCommands")

@@ -25,7 +25,7 @@ import pyads
 import pytest
 from ads_server_helpers import free_port
 
-from shared.ads_contract import INDEX_GROUP_PLC_MEMORY, symbol
+from shared.ads_contract import INDEXGROUP_DATA, symbol
 
 ROOT = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
@@ -106,7 +106,7 @@ def probe(port: int) -> Probe:
         try:
             plc.open()
             plc.set_timeout(1000)
-            cycle = int(plc.read(INDEX_GROUP_PLC_MEMORY, CYCLE.offset, pyads.PLCTYPE_ULINT))
+            cycle = int(plc.read(INDEXGROUP_DATA, CYCLE.offset, pyads.PLCTYPE_ULINT))
             times.append(time.perf_counter() - start)
         except pyads.ADSError:
             times.append(float("inf"))

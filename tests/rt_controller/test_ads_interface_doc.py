@@ -12,7 +12,7 @@ import pytest
 from shared.ads_contract import (
     COMMAND_CAPACITY,
     IMAGE_SIZE,
-    INDEX_GROUP_PLC_MEMORY,
+    INDEXGROUP_DATA,
     SAMPLE_CAPACITY,
     STRUCT_TYPES,
     SYMBOLS,
@@ -72,7 +72,7 @@ def test_the_symbol_table_lists_address_size_and_owner(text: str) -> None:
         owner = "client" if s.access == Access.CLIENT_WRITES else "controller"
         row = f"| `{s.name}` | `{s.type_name}` | {s.offset} | {s.size} | {owner} | {s.comment} |"
         assert row in text, row
-    assert f"0x{INDEX_GROUP_PLC_MEMORY:X}" in text
+    assert f"0x{INDEXGROUP_DATA:X}" in text
     assert f"The image is {IMAGE_SIZE} bytes" in text
     assert f"`COMMAND_CAPACITY` = {COMMAND_CAPACITY}" in text
     assert f"`SAMPLE_CAPACITY` = {SAMPLE_CAPACITY}" in text

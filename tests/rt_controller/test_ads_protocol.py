@@ -25,7 +25,7 @@ from rt_controller.ads.notifications import Notifier
 from rt_controller.ads.protocol import FIRST_ROUTER_PORT, AdsProtocol
 from rt_controller.ads.symbols import PlcMemory, SymbolTable
 from rt_controller.image import ProcessImage
-from shared.ads_contract import INDEX_GROUP_PLC_MEMORY, symbol
+from shared.ads_contract import INDEXGROUP_DATA, symbol
 
 HEARTBEAT = symbol("GVL_Twin.nHeartbeat").offset
 
@@ -133,10 +133,8 @@ def replies(transport: FakeTransport) -> list[tuple[int, bytes]]:
 
 REQUESTS = [
     frame(AdsCommand.READ_STATE, invoke_id=1),
-    frame(AdsCommand.READ, read_req(INDEX_GROUP_PLC_MEMORY, HEARTBEAT, 4), invoke_id=2),
-    frame(
-        AdsCommand.WRITE, write_req(INDEX_GROUP_PLC_MEMORY, HEARTBEAT, b"\x01\0\0\0"), invoke_id=3
-    ),
+    frame(AdsCommand.READ, read_req(INDEXGROUP_DATA, HEARTBEAT, 4), invoke_id=2),
+    frame(AdsCommand.WRITE, write_req(INDEXGROUP_DATA, HEARTBEAT, b"\x01\0\0\0"), invoke_id=3),
     frame(AdsCommand.READ_DEVICE_INFO, invoke_id=4),
 ]
 
@@ -226,7 +224,7 @@ def test_connection_lost_frees_handles_and_notifications(dispatcher: Dispatcher)
     protocol, _transport = connect(dispatcher, hooks)
     name = b"GVL_Twin.nHeartbeat\0"
     protocol.data_received(frame(AdsCommand.READ_WRITE, rw_req(ADSIGRP_SYM_HNDBYNAME, 0, 4, name)))
-    note = struct.pack("<IIIIII", INDEX_GROUP_PLC_MEMORY, 0, 8, ADSTRANS_SERVERCYCLE, 0, 0)
+    note = struct.pack("<IIIIII", INDEXGROUP_DATA, 0, 8, ADSTRANS_SERVERCYCLE, 0, 0)
     protocol.data_received(frame(AdsCommand.ADD_DEVICE_NOTIFICATION, note + bytes(16)))
     conn = protocol.connection
     assert conn is not None and len(conn.handles) == 1 and len(conn.notifications) == 1
@@ -239,7 +237,7 @@ def test_connection_lost_frees_handles_and_notifications(dispatcher: Dispatcher)
 
 def test_notifications_reach_the_transport(dispatcher: Dispatcher) -> None:
     protocol, transport = connect(dispatcher)
-    note = struct.pack("<IIIIII", INDEX_GROUP_PLC_MEMORY, 0, 8, ADSTRANS_SERVERCYCLE, 0, 0)
+    note = struct.pack("<IIIIII", INDEXGROUP_DATA, 0, 8, ADSTRANS_SERVERCYCLE, 0, 0)
     protocol.data_received(frame(AdsCommand.ADD_DEVICE_NOTIFICATION, note + bytes(16)))
     transport.written.clear()
     dispatcher.notifier.poll(dispatcher.notifier.clock() + 10**9)
@@ -250,7 +248,7 @@ def test_notifications_reach_the_transport(dispatcher: Dispatcher) -> None:
 def test_back_pressure_pauses_reading_and_drops_notifications(dispatcher: Dispatcher) -> None:
     protocol, transport = connect(dispatcher)
     assert transport.limits == (1 << 16, 1 << 14)
-    note = struct.pack("<IIIIII", INDEX_GROUP_PLC_MEMORY, 0, 8, ADSTRANS_SERVERCYCLE, 0, 0)
+    note = struct.pack("<IIIIII", INDEXGROUP_DATA, 0, 8, ADSTRANS_SERVERCYCLE, 0, 0)
     protocol.data_received(frame(AdsCommand.ADD_DEVICE_NOTIFICATION, note + bytes(16)))
     transport.written.clear()
     protocol.pause_writing()

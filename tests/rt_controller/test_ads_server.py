@@ -16,7 +16,7 @@ from rt_controller.ads.codec import AmsNetId
 from rt_controller.ads.constants import AdsCommand, AdsErrorCode
 from rt_controller.ads.server import AdsServerConfig
 from rt_controller.image import SERVER_HEARTBEAT_OFFSET, ProcessImage
-from shared.ads_contract import INDEX_GROUP_PLC_MEMORY
+from shared.ads_contract import INDEXGROUP_DATA
 from shared.errors import ConfigError
 
 
@@ -139,7 +139,7 @@ def test_source_net_ids_outside_the_allow_list_get_0x6(image: ProcessImage) -> N
     async def main() -> None:
         async with running(config, image):
             reader, writer = await asyncio.open_connection("127.0.0.1", port)
-            read = read_req(INDEX_GROUP_PLC_MEMORY, 0, 4)
+            read = read_req(INDEXGROUP_DATA, 0, 4)
             header, data = await request(reader, writer, frame(AdsCommand.READ, read))
             assert header.error_code == AdsErrorCode.TARGET_PORT_NOT_FOUND and data == b""
             header, data = await request(

@@ -31,7 +31,7 @@ from rt_controller.image import ProcessImage
 from shared.ads_contract import (
     COMMAND_DTYPE,
     IMAGE_SIZE,
-    INDEX_GROUP_PLC_MEMORY,
+    INDEXGROUP_DATA,
     SAMPLE_DTYPE,
     STATUS_DTYPE,
     SYMBOLS,
@@ -169,7 +169,7 @@ def test_get_all_symbols_and_symbol_info(plc: pyads.Connection) -> None:
     assert [s.name for s in symbols] == [s.name for s in SYMBOLS]
     by_name = {s.name: s for s in symbols}
     for s in SYMBOLS:
-        assert by_name[s.name].index_group == INDEX_GROUP_PLC_MEMORY
+        assert by_name[s.name].index_group == INDEXGROUP_DATA
         assert by_name[s.name].index_offset == s.offset
         assert by_name[s.name].symbol_type == s.type_name
     act = plc.get_symbol("GVL_Twin.stStatus.fAxisAct")
@@ -190,15 +190,15 @@ def test_block_reads_of_hundreds_of_ring_records(
     raw = records.tobytes()
     buffer_type = ctypes.c_ubyte * len(raw)
     offset = COMMANDS.offset + 100 * COMMAND_DTYPE.itemsize
-    plc.write(INDEX_GROUP_PLC_MEMORY, offset, buffer_type.from_buffer_copy(raw), buffer_type)
-    back = plc.read(INDEX_GROUP_PLC_MEMORY, offset, buffer_type, return_ctypes=True)
+    plc.write(INDEXGROUP_DATA, offset, buffer_type.from_buffer_copy(raw), buffer_type)
+    back = plc.read(INDEXGROUP_DATA, offset, buffer_type, return_ctypes=True)
     assert bytes(back) == raw  # 72 kB in one Read
     samples = np.zeros(n, SAMPLE_DTYPE)
     samples["nCycle"] = np.arange(n)
     samples["fTtpError"] = np.linspace(0, 1e-5, n)
     controller.write(SAMPLES.offset, samples.tobytes())
     sample_type = ctypes.c_ubyte * (n * SAMPLE_DTYPE.itemsize)
-    got = plc.read(INDEX_GROUP_PLC_MEMORY, SAMPLES.offset, sample_type, return_ctypes=True)
+    got = plc.read(INDEXGROUP_DATA, SAMPLES.offset, sample_type, return_ctypes=True)
     decoded = np.frombuffer(bytes(got), SAMPLE_DTYPE)
     np.testing.assert_array_equal(decoded["nCycle"], samples["nCycle"])
     np.testing.assert_allclose(decoded["fTtpError"], samples["fTtpError"], rtol=0, atol=0)
@@ -221,13 +221,13 @@ def test_errors_come_back_with_their_codes_and_the_connection_survives(
     ) == (E.INVALID_ACCESS)
     assert ads_error(
         lambda: plc.write(
-            INDEX_GROUP_PLC_MEMORY, symbol("GVL_Twin.nCmdReadIndex").offset, 1, pyads.PLCTYPE_ULINT
+            INDEXGROUP_DATA, symbol("GVL_Twin.nCmdReadIndex").offset, 1, pyads.PLCTYPE_ULINT
         )
     ) == (E.INVALID_ACCESS)
     assert ads_error(lambda: plc.read_by_name("GVL_Twin.nHeartbeat", pyads.PLCTYPE_ULINT)) == (
         E.INVALID_SIZE
     )
-    assert ads_error(lambda: plc.read(INDEX_GROUP_PLC_MEMORY, IMAGE_SIZE, pyads.PLCTYPE_UDINT)) == (
+    assert ads_error(lambda: plc.read(INDEXGROUP_DATA, IMAGE_SIZE, pyads.PLCTYPE_UDINT)) == (
         E.INVALID_INDEX_OFFSET
     )
     assert ads_error(lambda: plc.read(0x1234, 0, pyads.PLCTYPE_UDINT)) == E.INVALID_INDEX_GROUP
@@ -322,7 +322,7 @@ def test_cyclic_notifications(plc: pyads.Connection) -> None:
 
     attr = pyads.NotificationAttrib(8, pyads.ADSTRANS_SERVERCYCLE, max_delay=0, cycle_time=10)
     handles = plc.add_device_notification(
-        (INDEX_GROUP_PLC_MEMORY, symbol("GVL_Twin.nSampleReadIndex").offset), attr, callback
+        (INDEXGROUP_DATA, symbol("GVL_Twin.nSampleReadIndex").offset), attr, callback
     )
     assert handles is not None
     time.sleep(0.5)

@@ -30,7 +30,7 @@ from rt_controller.ads.symbols import (
 from rt_controller.image import ProcessImage
 from shared.ads_contract import (
     IMAGE_SIZE,
-    INDEX_GROUP_PLC_MEMORY,
+    INDEXGROUP_DATA,
     ST_TWIN_STATUS,
     STATUS_DTYPE,
     STRUCT_TYPES,
@@ -136,7 +136,7 @@ def test_symbol_entries_decode_to_the_contract(table: SymbolTable) -> None:
     assert info is not None
     entry, end = codec.decode_symbol_entry(info.entry)
     assert end == len(info.entry)
-    assert entry.index_group == INDEX_GROUP_PLC_MEMORY
+    assert entry.index_group == INDEXGROUP_DATA
     assert entry.data_type == ADST_UINT64
     assert entry.flags == ADSSYMBOLFLAG_READONLY  # controller-owned
     fdu = table.lookup("GVL_Twin.stParams.fDuMax")
@@ -242,11 +242,9 @@ def test_memory_reads_status_under_the_seqlock(image: ProcessImage) -> None:
     struct.pack_into("<Q", record, 0, 1234)
     image.publish_status(status)
     handles = HandleTable()
-    code, data = memory.read(handles, INDEX_GROUP_PLC_MEMORY, 0, 8)
+    code, data = memory.read(handles, INDEXGROUP_DATA, 0, 8)
     assert code == 0 and isinstance(data, bytes) and struct.unpack("<Q", data)[0] == 1234
-    code, data = memory.read(
-        handles, INDEX_GROUP_PLC_MEMORY, symbol("GVL_Twin.aCommands").offset, 8
-    )
+    code, data = memory.read(handles, INDEXGROUP_DATA, symbol("GVL_Twin.aCommands").offset, 8)
     assert code == 0 and isinstance(data, memoryview)
     assert STATUS_DTYPE.itemsize == ST_TWIN_STATUS.size
 

@@ -38,7 +38,7 @@ from rt_controller.settings import build_settings
 from shared.ads_contract import (
     COMMAND_CAPACITY,
     COMMAND_DTYPE,
-    INDEX_GROUP_PLC_MEMORY,
+    INDEXGROUP_DATA,
     SAMPLE_CAPACITY,
     SAMPLE_DTYPE,
     ControlCommand,
@@ -264,7 +264,7 @@ class AdsTwin:
             raw = batch[done : done + n].tobytes()
             t = ctypes.c_ubyte * len(raw)
             offset = base + slot * COMMAND_DTYPE.itemsize
-            self.plc.write(INDEX_GROUP_PLC_MEMORY, offset, t.from_buffer_copy(raw), t)
+            self.plc.write(INDEXGROUP_DATA, offset, t.from_buffer_copy(raw), t)
             done += n
         self.written += len(batch)
         self.plc.write_by_name("GVL_Twin.nCmdWriteIndex", self.written, pyads.PLCTYPE_ULINT)
@@ -293,7 +293,7 @@ class AdsTwin:
             n = min(head - self.read, SAMPLE_CAPACITY - slot)
             t = ctypes.c_ubyte * (n * SAMPLE_DTYPE.itemsize)
             offset = base + slot * SAMPLE_DTYPE.itemsize
-            raw = self.plc.read(INDEX_GROUP_PLC_MEMORY, offset, t, return_ctypes=True)
+            raw = self.plc.read(INDEXGROUP_DATA, offset, t, return_ctypes=True)
             out.append(np.frombuffer(bytes(raw), SAMPLE_DTYPE).copy())
             self.read += n
         self.plc.write_by_name("GVL_Twin.nSampleReadIndex", self.read, pyads.PLCTYPE_ULINT)

@@ -26,13 +26,22 @@ from shared.ads_contract import (
     SAMPLE_CAPACITY,
     SAMPLE_DTYPE,
     STATUS_DTYPE,
+    SYM_CMD_READ_INDEX,
+    SYM_CMD_WRITE_INDEX,
+    SYM_COMMANDS,
+    SYM_CONTROL,
+    SYM_HEARTBEAT,
+    SYM_PARAMS,
+    SYM_SAMPLE_READ_INDEX,
+    SYM_SAMPLE_WRITE_INDEX,
+    SYM_SAMPLES,
+    SYM_STATUS,
     SYMBOLS,
     ControlCommand,
 )
+from shared.ads_numbers import AMS_TCP_PORT, PORT_TC3PLC1
 from shared.errors import ContourTwinError
 
-ADSIGRP_SUMUP_READ = 0xF080
-ADSIGRP_SUMUP_WRITE = 0xF081
 RING_RECORDS_PER_CALL = 512
 """Records per ADS call when moving ring data (68-119 KB per frame)."""
 
@@ -66,8 +75,8 @@ class LinkAddress:
 
     ams_net_id: str
     host: str
-    tcp_port: int = 48898
-    ams_port: int = 851
+    tcp_port: int = AMS_TCP_PORT
+    ams_port: int = PORT_TC3PLC1
 
 
 def _bytes_type(n: int) -> Any:
@@ -200,16 +209,16 @@ class ControllerLink:
     # ------------------------------------------------------------------ contract values
     def read_status(self) -> NDArray[Any]:
         """``GVL_Twin.stStatus`` as one ``STATUS_DTYPE`` record."""
-        return np.frombuffer(self.read_raw("GVL_Twin.stStatus"), dtype=STATUS_DTYPE)[0]
+        return np.frombuffer(self.read_raw(SYM_STATUS), dtype=STATUS_DTYPE)[0]
 
     def read_indices(self) -> tuple[NDArray[Any], int, int, int]:
         """Status, command read index, command write index, sample write index in one call."""
         st, cr, cw, sw = self.sum_read(
             [
-                "GVL_Twin.stStatus",
-                "GVL_Twin.nCmdReadIndex",
-                "GVL_Twin.nCmdWriteIndex",
-                "GVL_Twin.nSampleWriteIndex",
+                SYM_STATUS,
+                SYM_CMD_READ_INDEX,
+                SYM_CMD_WRITE_INDEX,
+                SYM_SAMPLE_WRITE_INDEX,
             ]
         )
         status = np.frombuffer(st, dtype=STATUS_DTYPE)[0]
@@ -223,20 +232,20 @@ class ControllerLink:
         rec["fDuMax"] = du_max
         rec["fWatchdog_s"] = watchdog_s
         rec["bFeedback"] = feedback
-        self.write_raw("GVL_Twin.stParams", rec.tobytes())
+        self.write_raw(SYM_PARAMS, rec.tobytes())
 
     def control(self, command: ControlCommand) -> int:
         """Issue a control command; returns the sequence number to wait for in nCommandAck."""
-        cur = np.frombuffer(self.read_raw("GVL_Twin.stControl"), dtype=CONTROL_DTYPE)[0]
+        cur = np.frombuffer(self.read_raw(SYM_CONTROL), dtype=CONTROL_DTYPE)[0]
         seq = (int(cur["nSequence"]) + 1) & 0xFFFFFFFF
         rec = np.zeros(1, dtype=CONTROL_DTYPE)
         rec["nCommand"] = int(command)
         rec["nSequence"] = seq
-        self.write_raw("GVL_Twin.stControl", rec.tobytes())
+        self.write_raw(SYM_CONTROL, rec.tobytes())
         return seq
 
     def heartbeat(self, value: int) -> None:
-        self.write_raw("GVL_Twin.nHeartbeat", _U32.pack(value & 0xFFFFFFFF))
+        self.write_raw(SYM_HEARTBEAT, _U32.pack(value & 0xFFFFFFFF))
 
     def write_commands(self, first_index: int, records: NDArray[Any]) -> None:
         """Write records for ring indices ``first_index ...`` then advance nCmdWriteIndex.
@@ -251,9 +260,9 @@ class ControllerLink:
         while pos < n:
             slot = (first_index + pos) % COMMAND_CAPACITY
             count = min(n - pos, COMMAND_CAPACITY - slot, RING_RECORDS_PER_CALL)
-            self.write_raw("GVL_Twin.aCommands", records[pos : pos + count].tobytes(), slot * size)
+            self.write_raw(SYM_COMMANDS, records[pos : pos + count].tobytes(), slot * size)
             pos += count
-        self.write_raw("GVL_Twin.nCmdWriteIndex", _U64.pack(first_index + n))
+        self.write_raw(SYM_CMD_WRITE_INDEX, _U64.pack(first_index + n))
 
     def read_samples(self, first_index: int, count: int) -> NDArray[Any]:
         """Sample records ``first_index .. first_index + count - 1`` from the sample ring."""
@@ -263,12 +272,12 @@ class ControllerLink:
         while pos < count:
             slot = (first_index + pos) % SAMPLE_CAPACITY
             n = min(count - pos, SAMPLE_CAPACITY - slot, RING_RECORDS_PER_CALL)
-            parts.append(self.read_raw("GVL_Twin.aSamples", slot * size, n * size))
+            parts.append(self.read_raw(SYM_SAMPLES, slot * size, n * size))
             pos += n
         return np.frombuffer(b"".join(parts), dtype=SAMPLE_DTYPE)
 
     def ack_samples(self, index: int) -> None:
-        self.write_raw("GVL_Twin.nSampleReadIndex", _U64.pack(index))
+        self.write_raw(SYM_SAMPLE_READ_INDEX, _U64.pack(index))
 
     def read_u64(self, name: str) -> int:
         return int(_U64.unpack(self.read_raw(name))[0])

@@ -25,6 +25,9 @@ from numpy.typing import NDArray
 from shared.ads_contract import (
     COMMAND_CAPACITY,
     SAMPLE_CAPACITY,
+    SYM_CMD_READ_INDEX,
+    SYM_CMD_WRITE_INDEX,
+    SYM_SAMPLE_WRITE_INDEX,
     ControlCommand,
     StatusFlag,
     TwinState,
@@ -145,13 +148,13 @@ def _empty_ring(link: ControllerLink, options: StreamOptions) -> int:
     RESET empties the ring (docs/ads-interface.md); a target that predates that rule still
     empties it on STOP, which every target implements, so one STOP is tried before giving up.
     """
-    read_index = link.read_u64("GVL_Twin.nCmdReadIndex")
-    written = link.read_u64("GVL_Twin.nCmdWriteIndex")
+    read_index = link.read_u64(SYM_CMD_READ_INDEX)
+    written = link.read_u64(SYM_CMD_WRITE_INDEX)
     if written != read_index:
         _wait_ack(link, link.control(ControlCommand.STOP), options.start_timeout_s)
         _wait_idle(link, options.reset_timeout_s)
-        read_index = link.read_u64("GVL_Twin.nCmdReadIndex")
-        written = link.read_u64("GVL_Twin.nCmdWriteIndex")
+        read_index = link.read_u64(SYM_CMD_READ_INDEX)
+        written = link.read_u64(SYM_CMD_WRITE_INDEX)
     if written != read_index:
         raise RunError(f"command ring not empty ({written - read_index} records) while IDLE")
     return read_index
@@ -197,7 +200,7 @@ def stream_run(
         patience,
     )
     cmd_base = _empty_ring(link, options)
-    sample_cursor = _retrying(lambda: link.read_u64("GVL_Twin.nSampleWriteIndex"), patience)
+    sample_cursor = _retrying(lambda: link.read_u64(SYM_SAMPLE_WRITE_INDEX), patience)
     _retrying(lambda: link.ack_samples(sample_cursor), patience)
     if on_sample_base:
         on_sample_base(sample_cursor)

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from sqlalchemy import Engine, select, update
 from sqlalchemy.orm import Session
 
-from shared.ads_contract import COMMAND_DTYPE, SAMPLE_CAPACITY, SAMPLE_DTYPE
+from shared.ads_contract import COMMAND_DTYPE, SAMPLE_CAPACITY, SAMPLE_DTYPE, SYM_SAMPLE_WRITE_INDEX
 from shared.command_limits import CommandLimitError, LimitUsage, limit_usage
 from shared.errors import ContourTwinError
 from shared.feedback import DU_MAX_PAPER
@@ -354,7 +354,7 @@ class JobService:
         entry = self._registry.get(machine_id)
         stored = self._samples.count(job_id)
         with ControllerLink(entry.address, self._timeout_ms) as link:
-            write_index = link.read_u64("GVL_Twin.nSampleWriteIndex")
+            write_index = link.read_u64(SYM_SAMPLE_WRITE_INDEX)
             first = base + stored
             start = max(first, write_index - SAMPLE_CAPACITY + 1)
             count = write_index - start
