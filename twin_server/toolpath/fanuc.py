@@ -305,7 +305,7 @@ def read_g06_2(
     Toolpath
         Vector-form dual NURBS of degree P - 1 on the program's knots and weights; its ``fit``
         reports the A/C conversion (``None`` for tool vectors and constant orientation, which
-        are exact).
+        are exact); ``source_lines`` pairs every knot with the line of its block.
 
     Raises
     ------
@@ -343,7 +343,10 @@ def read_g06_2(
                 n_points=len(rotary),
             )
     path = DualNurbsPath(tip, second, OrientationForm.VECTOR, reader.modal.feed_m_per_s)
-    return Toolpath(name=name, path=path, fit=fit)
+    # Every knot is a parameter value written on one block: a place between two knots lies
+    # between their blocks (knots are non-decreasing, so the sites are sorted).
+    sources = tuple(zip(curve.knots, curve.knot_lines, strict=True))
+    return Toolpath(name=name, path=path, fit=fit, source_lines=sources)
 
 
 def _comment_text(text: str) -> str:

@@ -53,7 +53,8 @@ def read_g01(
     -------
     Toolpath
         Cubic vector-form dual B-spline; ``fit`` reports the largest errors at the programmed
-        poses (within the tolerances) and the deviation from the straight moves in between.
+        poses (within the tolerances) and the deviation from the straight moves in between;
+        ``source_lines`` gives the line of every fitted pose at its parameter.
 
     Raises
     ------
@@ -161,11 +162,11 @@ def read_g01(
     )
     if np.count_nonzero(keep) < 2:
         raise ToolpathError("the program has fewer than two distinct cutting poses")
-    tip, ori, report = _fit_within_chords(
+    tip, ori, report, sources = _fit_within_chords(
         tips_m[keep], orientations[keep], [ln for ln, k in zip(lines, keep, strict=True) if k], opts
     )
     path = DualNurbsPath(tip, ori, OrientationForm.VECTOR, modal.feed_m_per_s)
-    return Toolpath(name=name, path=path, fit=report)
+    return Toolpath(name=name, path=path, fit=report, source_lines=sources)
 
 
 def _distance_to_moves(points: Array, tips: Array) -> Array:
@@ -188,11 +189,14 @@ def _fit_within_chords(
     orientations: Array,
     lines: list[int],
     opts: GcodeOptions,
-) -> tuple[Nurbs, Nurbs, FitReport]:
+) -> tuple[Nurbs, Nurbs, FitReport, tuple[tuple[float, int], ...]]:
     """Fit the poses so that the curve stays within ``opts.chord_deviation_max_m`` of every
     programmed straight move: where it leaves one by more (the spline rounding a corner), the
     move's midpoint becomes a fitted point and the fit is repeated, as a CNC's corner blending
-    keeps within its tolerance. Refused with the move's lines when that does not converge."""
+    keeps within its tolerance. Refused with the move's lines when that does not converge.
+
+    Returns the curves, the report and the ``(u, line)`` site of every fitted pose (an added
+    midpoint carries the line of the move it lies on), for :attr:`Toolpath.source_lines`."""
     tips, oris, src = tips_m, orientations, np.asarray(lines)
     for _ in range(CHORD_REFINEMENT_ROUNDS + 1):
         tip, ori, report = fit_poses(
@@ -207,7 +211,9 @@ def _fit_within_chords(
         bad = np.flatnonzero(deviation > opts.chord_deviation_max_m)
         if bad.size == 0:
             added = len(tips) - len(tips_m)
-            return tip, ori, replace(report, n_points=len(tips_m), chord_points_added=added)
+            sources = tuple((float(a), int(b)) for a, b in zip(u, src, strict=True))
+            report = replace(report, n_points=len(tips_m), chord_points_added=added)
+            return tip, ori, report, sources
         mid_oris = oris[bad] + oris[bad + 1]
         mid_oris /= np.linalg.norm(mid_oris, axis=1)[:, None]
         tips = np.insert(tips, bad + 1, mid_tips[bad], axis=0)

@@ -123,6 +123,11 @@ class Toolpath:
     description : str
     fit : FitReport or None
         Set by the G-code importers whose curves are fitted; ``None`` for exact data.
+    source_lines : tuple of (float, int) pairs
+        For a toolpath imported from G-code: ``(u, line)`` sites sorted by the path parameter
+        ``u``, the program line each place of the curve comes from (a fitted G01 pose, a G06.2
+        knot), so that errors found on the path can name the program lines
+        (:func:`lines_at`); empty for other sources. Not part of the JSON document.
 
     Attributes
     ----------
@@ -144,6 +149,7 @@ class Toolpath:
     second_point_distance_m: float | None = None
     description: str = ""
     fit: FitReport | None = None
+    source_lines: tuple[tuple[float, int], ...] = ()
     length_m: float = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -159,6 +165,7 @@ class Toolpath:
                 f"{FEED_MAX_M_PER_S * 1e3:g} mm/s, got {feed * 1e3:.6g} mm/s",
                 where="feed_mm_per_s",
             )
+        _check_source_lines(self.source_lines)
         second = self.path.form is OrientationForm.SECOND_POINT
         d = self.second_point_distance_m
         if second and d is None:
@@ -187,6 +194,47 @@ class Toolpath:
         object.__setattr__(self, "length_m", length)
         # Raises if the orientation is zero anywhere on the sampled path.
         self.path.orientation(span_samples(self.path.tip))
+
+
+def _check_source_lines(sites: tuple[tuple[float, int], ...]) -> None:
+    """Raise :class:`ToolpathError` unless ``sites`` are ``(finite u, line >= 1)`` pairs sorted
+    by ``u``."""
+    previous = -math.inf
+    for i, site in enumerate(sites):
+        ok = len(site) == 2 and isinstance(site[1], int) and not isinstance(site[1], bool)
+        if not ok or not math.isfinite(site[0]) or site[1] < 1:
+            raise ToolpathError(
+                f"source_lines.{i}: expected a pair (finite u, line number >= 1), got {site!r}",
+                where=f"source_lines.{i}",
+            )
+        if site[0] < previous:
+            raise ToolpathError(
+                f"source_lines.{i}: expected sites sorted by u, got u = {site[0]!r} after "
+                f"{previous!r}",
+                where=f"source_lines.{i}",
+            )
+        previous = site[0]
+
+
+def lines_at(toolpath: Toolpath, u: float) -> tuple[int, int] | None:
+    """The program lines around the path parameter ``u``: ``(first, last)``, equal when ``u``
+    lies on a site or between two sites of one line; ``None`` without :attr:`source_lines`.
+
+    Between two sites the lines of both are named (the G01 move from the pose of ``first`` to
+    the pose of ``last``, the G06.2 knot span from the block of ``first`` to that of ``last``);
+    outside the sites the nearest one.
+    """
+    sites = toolpath.source_lines
+    if not sites or not math.isfinite(u):
+        return None
+    us = np.fromiter((site[0] for site in sites), dtype=np.float64, count=len(sites))
+    k = int(np.searchsorted(us, u, side="right"))
+    if k == 0:
+        return sites[0][1], sites[0][1]
+    before = sites[k - 1]
+    if k == len(sites) or before[0] == u:
+        return before[1], before[1]
+    return before[1], sites[k][1]
 
 
 @dataclass(frozen=True, slots=True)
