@@ -10,6 +10,9 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
+from shared.errors import ContourTwinError
+from twin_server.api.deps import field_names
+from twin_server.api.routers.jobs import TRACE_UNITS
 from twin_server.app import create_app
 from twin_server.settings import load_settings
 
@@ -142,3 +145,44 @@ def test_plans_report_command_limits_and_jobs_refuse_an_excess(client: TestClien
     assert "jerk A" in refused.json()["detail"]
     allowed = client.post("/api/v1/jobs", json={**job, "allow_limit_excess": True})
     assert allowed.status_code == 201
+
+
+def test_field_lists_of_samples_and_commands_parse_alike() -> None:
+    known = ("nCycle", "fAxisAct", "fTtpError")
+    assert field_names(None, known, "sample") == list(known)
+    assert field_names("", known, "sample") == list(known)  # empty: every member
+    assert field_names(" fTtpError, ,nCycle,", known, "sample") == ["fTtpError", "nCycle"]
+    assert field_names(" , ", known, "sample") == []  # only separators: no member
+    with pytest.raises(ContourTwinError) as exc:
+        field_names("nCycle,fNope,x", known, "command")
+    assert str(exc.value) == (
+        "unknown command fields ['fNope', 'x']; known: nCycle, fAxisAct, fTtpError"
+    )
+
+
+def test_trace_of_a_job_without_samples_is_empty(client: TestClient) -> None:
+    toolpath = upload(client).json()["id"]
+    r = client.post("/api/v1/jobs", json={"machine_id": "m1", "toolpath_id": toolpath})
+    assert r.status_code == 201, r.text
+    job_id = r.json()["id"]
+    deadline = time.monotonic() + 60
+    while (job := client.get(f"/api/v1/jobs/{job_id}").json())["state"] not in (
+        "done",
+        "failed",
+        "cancelled",
+    ):
+        assert time.monotonic() < deadline, job
+        time.sleep(0.1)
+    assert job["state"] == "failed" and job["plan_id"] is not None  # no controller: no samples
+    r = client.get(f"/api/v1/jobs/{job_id}/trace", params={"max_points": 2})
+    assert r.status_code == 200, r.text
+    assert r.json() == {
+        "job_id": job_id,
+        "plan_id": job["plan_id"],
+        "state": "failed",
+        "units": TRACE_UNITS,
+        "cycles_planned": job["cycles_planned"],
+        "count": 0,
+        "every": 1,
+    }
+    assert client.get("/api/v1/jobs/nope/trace").status_code == 404

@@ -12,6 +12,7 @@ from fastapi import Depends, Path, Query, Request
 from starlette.datastructures import UploadFile
 from starlette.types import Message
 
+from shared.errors import ContourTwinError
 from shared.machine import Machine
 from twin_server.planning import PlanService
 from twin_server.repositories.toolpaths import ToolpathRepository
@@ -52,6 +53,24 @@ ToCycleQuery = Annotated[
     int | None,
     Query(alias="to", ge=0, le=DB_INT_MAX, description="End cycle (exclusive), >= from"),
 ]
+
+
+FieldsQuery = Annotated[str | None, Query(description="comma-separated member names")]
+
+
+def field_names(fields: str | None, known: tuple[str, ...], what: str) -> list[str]:
+    """The record members named by a ``fields`` query (all of ``known`` when absent or empty).
+
+    Raises :class:`ContourTwinError` (400, as before: clients test for it) naming the unknown
+    ``what`` fields and the known ones.
+    """
+    if not fields:
+        return list(known)
+    names = [f.strip() for f in fields.split(",") if f.strip()]
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ContourTwinError(f"unknown {what} fields {unknown}; known: {', '.join(known)}")
+    return names
 
 
 def cycle_range(from_cycle: int, to_cycle: int | None, default_span: int) -> tuple[int, int]:

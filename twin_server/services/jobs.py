@@ -87,6 +87,42 @@ class JobRequest:
     """Run a plan whose commands exceed the command limits (refused otherwise)."""
 
 
+@dataclass(frozen=True, slots=True)
+class TracePoints:
+    """Every ``every``-th of a job's ``samples`` stored samples, ``m`` points, SI units.
+
+    ``cycle (m,)`` and ``t_s (m,)``: the samples' cycles and times from the plan's start;
+    ``tip_ref_m``, ``tip_act_m``, ``tip_foot_m (m, 3)``: the plan's tool tip of the same cycle,
+    the measured tip (forward kinematics of ``actual``) and its foot point on the reference path;
+    ``ttp_contour_m``, ``tori_contour_rad (m,)``: the contour errors; ``command``, ``precomp``,
+    ``applied``, ``actual (m, 5)``: axis positions (m, rad) in :class:`~shared.axes.Axis` order,
+    interpolated, pre-compensated, applied to the drives and measured.
+    """
+
+    samples: int
+    every: int
+    cycle: NDArray[np.int64]
+    t_s: NDArray[np.float64]
+    tip_ref_m: NDArray[np.float64]
+    tip_act_m: NDArray[np.float64]
+    tip_foot_m: NDArray[np.float64]
+    ttp_contour_m: NDArray[np.float64]
+    tori_contour_rad: NDArray[np.float64]
+    command: NDArray[np.float64]
+    precomp: NDArray[np.float64]
+    applied: NDArray[np.float64]
+    actual: NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class JobTrace:
+    """A job's document and its trace (``points`` None until its plan is done and samples are
+    stored)."""
+
+    job: dict[str, Any]
+    points: TracePoints | None
+
+
 def limit_refusal(plan_id: str, usage: dict[str, Any]) -> str:
     """The error text of a job refused because its plan exceeds the command limits."""
     worst = ", ".join(LimitUsage.from_dict(usage).exceeded())
@@ -483,6 +519,46 @@ class JobService:
     def samples(self, job_id: str, from_cycle: int, to_cycle: int | None) -> NDArray[Any]:
         self.get(job_id)
         return self._samples.query(job_id, from_cycle, to_cycle)
+
+    def trace(self, job_id: str, max_points: int) -> JobTrace:
+        """The stored samples of a job against its plan, every ``every``-th so that at most
+        ``max_points`` (>= 1) are kept; contour errors by :func:`evaluate`, the report's
+        evaluation, over all samples (the decimation only selects)."""
+        job = self.get(job_id)
+        plan_id = job["plan_id"]
+        if plan_id is None or self._plans.get(plan_id)["state"] != "done":
+            return JobTrace(job, None)
+        plan = self._plans.load(plan_id)
+        rec = self._samples.query(job_id, 0, plan.cycles)
+        n = int(rec.shape[0])
+        if n == 0:
+            return JobTrace(job, None)
+        machine = self._registry.get(job["machine_id"]).machine
+        cycles = rec["nCycle"].astype(np.int64)
+        pose = plan.pose[cycles]
+        actual = np.ascontiguousarray(rec["fAxisAct"])
+        _, ce = evaluate(machine, pose[:, :3], pose[:, 3:], actual)
+        every = -(-n // max_points)
+        pick = np.arange(0, n, every)
+        picked = cycles[pick]
+        # evaluate keeps its tips to itself: the plotted ones again, for the picked samples only
+        tips, _ = machine.kinematics.forward_many(actual[pick])
+        points = TracePoints(
+            samples=n,
+            every=every,
+            cycle=picked,
+            t_s=np.asarray(picked * plan.dt_s, dtype=np.float64),
+            tip_ref_m=pose[pick, :3],
+            tip_act_m=tips,
+            tip_foot_m=ce.foot_point[pick],
+            ttp_contour_m=ce.ttp_error_m[pick],
+            tori_contour_rad=ce.tori_error_rad[pick],
+            command=plan.u_m[picked],
+            precomp=plan.u_r[picked],
+            applied=np.asarray(rec["fAxisApplied"][pick], dtype=np.float64),
+            actual=actual[pick],
+        )
+        return JobTrace(job, points)
 
     def wait(self, job_id: str, timeout_s: float) -> dict[str, Any]:
         """Block until the job is in a terminal state (for the CLI and tests)."""

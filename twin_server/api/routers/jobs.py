@@ -16,19 +16,17 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from shared.ads_contract import SAMPLE_DTYPE
 from shared.axes import LINEAR_AXES, Axis
-from shared.contour import contour_errors
-from shared.errors import ContourTwinError
 from shared.units import DEG_PER_RAD, MM_PER_M, MRAD_PER_RAD, UM_PER_M
 from twin_server.api.deps import (
+    FieldsQuery,
     FromCycleQuery,
     JobIdPath,
     JobsDep,
-    MachinesDep,
-    PlansDep,
     SettingsDep,
     ToCycleQuery,
     WriteAccess,
     cycle_range,
+    field_names,
 )
 from twin_server.api.schemas import Flag, KCe, ResourceId
 from twin_server.planning import CompensationMode
@@ -110,17 +108,10 @@ def get_samples(
     settings: SettingsDep,
     from_cycle: FromCycleQuery = 0,
     to_cycle: ToCycleQuery = None,
-    fields: Annotated[str | None, Query(description="comma-separated member names")] = None,
+    fields: FieldsQuery = None,
     format: SampleFormat = SampleFormat.JSON,
 ) -> Any:
-    names = (
-        list(SAMPLE_FIELDS) if not fields else [f.strip() for f in fields.split(",") if f.strip()]
-    )
-    unknown = [n for n in names if n not in SAMPLE_FIELDS]
-    if unknown:  # 400, as before (clients test for it)
-        raise ContourTwinError(
-            f"unknown sample fields {unknown}; known: {', '.join(SAMPLE_FIELDS)}"
-        )
+    names = field_names(fields, SAMPLE_FIELDS, "sample")
     limit = settings.max_sample_query_cycles
     from_cycle, to_cycle = cycle_range(from_cycle, to_cycle, limit)
     if to_cycle - from_cycle > limit:
@@ -183,11 +174,10 @@ def _csv(rec: np.ndarray, names: list[str]) -> str:
 def get_trace(
     job_id: JobIdPath,
     jobs: JobsDep,
-    plans: PlansDep,
-    machines: MachinesDep,
     max_points: Annotated[int, Query(ge=2, le=50_000)] = 2000,
 ) -> dict[str, Any]:
-    job = jobs.get(job_id)
+    trace = jobs.trace(job_id, max_points)
+    job = trace.job
     doc: dict[str, Any] = {
         "job_id": job_id,
         "plan_id": job["plan_id"],
@@ -197,23 +187,9 @@ def get_trace(
         "count": 0,
         "every": 1,
     }
-    plan_id = job["plan_id"]
-    if plan_id is None or plans.get(plan_id)["state"] != "done":
+    p = trace.points
+    if p is None:
         return doc
-    plan = plans.load(plan_id)
-    rec = jobs.samples(job_id, 0, plan.cycles)
-    n = int(rec.shape[0])
-    if n == 0:
-        return doc
-    machine = machines.get(job["machine_id"]).machine
-    cycles = rec["nCycle"].astype(np.int64)
-    pose = plan.pose[cycles]
-    actual = np.ascontiguousarray(rec["fAxisAct"])
-    tips, oris = machine.kinematics.forward_many(actual)
-    ce = contour_errors(pose[:, :3], pose[:, 3:], tips, oris)
-    every = -(-n // max_points)
-    pick = np.arange(0, n, every)
-    picked = cycles[pick]
 
     def rounded(values: NDArray[Any], scale: float, decimals: int) -> list[float]:
         return np.round(np.asarray(values, dtype=np.float64) * scale, decimals).tolist()
@@ -223,25 +199,25 @@ def get_trace(
         linear = axis in LINEAR_AXES
         scale, decimals = (MM_PER_M, 6) if linear else (DEG_PER_RAD, 7)
         columns = (
-            ("command", plan.u_m[picked, axis]),
-            ("precomp", plan.u_r[picked, axis]),
-            ("applied", rec["fAxisApplied"][pick, axis]),
-            ("actual", actual[pick, axis]),
+            ("command", p.command[:, axis]),
+            ("precomp", p.precomp[:, axis]),
+            ("applied", p.applied[:, axis]),
+            ("actual", p.actual[:, axis]),
         )
         entry: dict[str, Any] = {"name": axis.name, "unit": "mm" if linear else "deg"}
         entry.update({k: rounded(v, scale, decimals) for k, v in columns})
         axes.append(entry)
     doc.update(
-        count=int(pick.shape[0]),
-        samples=n,
-        every=every,
-        cycle=picked.tolist(),
-        t_s=rounded(picked, plan.dt_s, 6),
-        tip_ref_mm=[rounded(pose[pick, i], MM_PER_M, 6) for i in range(3)],
-        tip_act_mm=[rounded(tips[pick, i], MM_PER_M, 6) for i in range(3)],
-        tip_foot_mm=[rounded(ce.foot_point[pick, i], MM_PER_M, 6) for i in range(3)],
-        ttp_contour_um=rounded(ce.ttp_error_m[pick], UM_PER_M, 3),
-        tori_contour_mrad=rounded(ce.tori_error_rad[pick], MRAD_PER_RAD, 5),
+        count=int(p.cycle.shape[0]),
+        samples=p.samples,
+        every=p.every,
+        cycle=p.cycle.tolist(),
+        t_s=rounded(p.t_s, 1.0, 6),
+        tip_ref_mm=[rounded(p.tip_ref_m[:, i], MM_PER_M, 6) for i in range(3)],
+        tip_act_mm=[rounded(p.tip_act_m[:, i], MM_PER_M, 6) for i in range(3)],
+        tip_foot_mm=[rounded(p.tip_foot_m[:, i], MM_PER_M, 6) for i in range(3)],
+        ttp_contour_um=rounded(p.ttp_contour_m, UM_PER_M, 3),
+        tori_contour_mrad=rounded(p.tori_contour_rad, MRAD_PER_RAD, 5),
         axes=axes,
     )
     return doc

@@ -11,9 +11,9 @@ from fastapi import APIRouter, Query
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.ads_contract import COMMAND_DTYPE
-from shared.errors import ContourTwinError
 from twin_server.api.deps import (
     DB_INT_MAX,
+    FieldsQuery,
     FromCycleQuery,
     PlanIdPath,
     PlansDep,
@@ -22,6 +22,7 @@ from twin_server.api.deps import (
     ToolpathIdPath,
     WriteAccess,
     cycle_range,
+    field_names,
 )
 from twin_server.api.schemas import Flag, KCe, ResourceId
 from twin_server.planning import CompensationKind, PlanRecipe
@@ -93,16 +94,9 @@ def get_commands(
     from_cycle: FromCycleQuery = 0,
     to_cycle: ToCycleQuery = None,
     every: Annotated[int, Query(ge=1, le=DB_INT_MAX, description="every n-th cycle")] = 1,
-    fields: Annotated[str | None, Query(description="comma-separated member names")] = None,
+    fields: FieldsQuery = None,
 ) -> dict[str, Any]:
-    names = (
-        list(COMMAND_FIELDS) if not fields else [f.strip() for f in fields.split(",") if f.strip()]
-    )
-    unknown = [n for n in names if n not in COMMAND_FIELDS]
-    if unknown:  # 400, as before (clients test for it)
-        raise ContourTwinError(
-            f"unknown command fields {unknown}; known: {', '.join(COMMAND_FIELDS)}"
-        )
+    names = field_names(fields, COMMAND_FIELDS, "command")
     if to_cycle is not None:
         cycle_range(from_cycle, to_cycle, 0)  # to before from: 422
     plan = plans.load(plan_id)
