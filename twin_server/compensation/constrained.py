@@ -695,6 +695,14 @@ def _solve_axis_qp(
     solver.settings.preconditioner_scale_cost = True
     solver.setup(sp.diags(pdiag, format="csc"), c, a_eq, beq, None, None, None, lo, hi)
     status = solver.solve()
+    if status == piqp.PIQP_MAX_ITER_REACHED:
+        # A hard window (limits far from binding after a jerk-limit change, say) can need more
+        # interior-point steps: once more, longer and ten times looser. The plan's limit usage
+        # is checked downstream of this, so a looser optimum cannot pass a limit unnoticed.
+        solver.settings.max_iter = 5 * settings.max_iter
+        solver.settings.eps_abs = 10.0 * settings.eps
+        solver.settings.eps_rel = 10.0 * settings.eps
+        status = solver.solve()
     ok = status == piqp.PIQP_SOLVED
     x = np.asarray(solver.result.x)
     q = qn[3:] + ax.unit * x[7 * np.arange(m)]
