@@ -20,6 +20,7 @@ from types import FrameType
 from rt_controller.settings import build_settings
 from rt_controller.supervisor import Supervisor
 from shared.errors import ConfigError
+from shared.logs import configure_logging
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -59,11 +60,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, _stop_before_start)
     args = _parser().parse_args(argv)
-    logging.basicConfig(
-        level=(args.log_level or "INFO").upper(),
-        stream=sys.stderr,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    configure_logging(args.log_level or "INFO")
     try:
         settings = build_settings(
             machine_file=args.machine,

@@ -37,6 +37,7 @@ from rt_controller.image import ProcessImage
 from rt_controller.loop import TwinLoop
 from rt_controller.settings import RtSettings, settings_from_json
 from shared.errors import ContourTwinError
+from shared.logs import configure_logging
 from shared.machine_file import load_machine, load_plant
 
 log = logging.getLogger("rt_controller.rt_process")
@@ -313,11 +314,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--parent", type=int, default=0, help="die with this parent process")
     args = parser.parse_args(argv)
     settings = settings_from_json(args.settings)
-    logging.basicConfig(
-        level=settings.log_level.upper(),
-        stream=sys.stderr,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    configure_logging(settings.log_level)
     if args.parent:
         die_with_parent(args.parent)
     return run_rt_process(settings, args.image)

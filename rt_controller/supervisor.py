@@ -31,6 +31,7 @@ from types import FrameType
 from rt_controller.image import LOOP_HEARTBEAT_OFFSET, ProcessImage
 from rt_controller.settings import RtSettings, settings_from_json
 from shared.errors import ContourTwinError
+from shared.logs import configure_logging
 
 log = logging.getLogger("rt_controller.supervisor")
 
@@ -256,11 +257,7 @@ def server_child_main(argv: Sequence[str]) -> int:
     parser.add_argument("--parent", type=int, default=0)
     args = parser.parse_args(argv)
     settings = settings_from_json(args.settings)
-    logging.basicConfig(
-        level=settings.log_level.upper(),
-        stream=sys.stderr,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    configure_logging(settings.log_level)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if args.parent:
         from rt_controller.rt_process import die_with_parent

@@ -14,6 +14,7 @@ from typing import Any
 import uvicorn
 
 from shared.errors import ContourTwinError
+from shared.logs import configure_logging
 from twin_server.app import create_app
 from twin_server.services.health import package_version
 from twin_server.settings import load_settings
@@ -83,9 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ContourTwinError as exc:
         print(f"twin-server: {exc}", file=sys.stderr)
         return 2
-    logging.basicConfig(
-        level=settings.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
+    configure_logging(settings.log_level)
     try:
         app = create_app(settings, migrate=args.migrate)
     except ContourTwinError as exc:

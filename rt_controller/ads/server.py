@@ -62,6 +62,7 @@ from rt_controller.ads.symbols import (
 )
 from rt_controller.image import ProcessImage
 from shared.errors import ConfigError, ContourTwinError
+from shared.logs import configure_logging
 
 __all__ = ["AdsServerConfig", "main", "run_server", "serve"]
 
@@ -430,13 +431,7 @@ async def serve(
 
 
 def _ensure_logging() -> None:
-    root = logging.getLogger()
-    if not root.handlers:
-        logging.basicConfig(
-            level=logging.INFO,
-            stream=sys.stderr,
-            format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        )
+    configure_logging("INFO")
 
 
 async def _serve_until_signal(config: AdsServerConfig, image: ProcessImage) -> None:
@@ -493,11 +488,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(),
-        stream=sys.stderr,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    configure_logging(args.log_level)
     try:
         config = AdsServerConfig(
             bind_host=args.bind,
