@@ -39,6 +39,7 @@ from rt_controller.settings import RtSettings, settings_from_json
 from shared.errors import ContourTwinError
 from shared.logs import configure_logging
 from shared.machine_file import load_machine, load_plant
+from shared.process import c_library, die_with_parent
 
 log = logging.getLogger("rt_controller.rt_process")
 
@@ -46,7 +47,6 @@ CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
 MCL_CURRENT = 1
 MCL_FUTURE = 2
-PR_SET_PDEATHSIG = 1
 PR_SET_TIMERSLACK = 29
 NS_PER_S = 1_000_000_000
 
@@ -59,21 +59,13 @@ class _Timespec(ctypes.Structure):
     _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
 
 
-def _libc() -> ctypes.CDLL:
-    try:
-        return ctypes.CDLL(None, use_errno=True)
-    except OSError:  # pragma: no cover - static interpreters
-        name = ctypes.util.find_library("c") or "libc.so.6"
-        return ctypes.CDLL(name, use_errno=True)
-
-
 class AbsoluteSleeper:
     """``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` through ctypes, on one timespec."""
 
     __slots__ = ("_call", "_ts", "_ts_ref")
 
     def __init__(self) -> None:
-        libc = _libc()
+        libc = c_library()
         try:
             fn = libc.clock_nanosleep
         except AttributeError as exc:  # pragma: no cover - every glibc/musl has it
@@ -117,7 +109,7 @@ class RealtimeSetup:
 
 def configure_realtime(cpu: int | None, sched_priority: int, lock_memory: bool) -> RealtimeSetup:
     """Pin, raise to SCHED_FIFO and lock memory where permitted; never raise for a refusal."""
-    libc = _libc()
+    libc = c_library()
     got_cpu: int | None = None
     if cpu is not None:
         try:
@@ -138,13 +130,6 @@ def configure_realtime(cpu: int | None, sched_priority: int, lock_memory: bool) 
     # Timer slack only matters under SCHED_OTHER (real-time tasks have none): 1 ns.
     libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0)
     return RealtimeSetup(cpu=got_cpu, sched_priority=got_prio, memory_locked=locked)
-
-
-def die_with_parent(parent_pid: int) -> None:
-    """SIGTERM this process when its parent dies (the supervisor killed with SIGKILL)."""
-    _libc().prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    if os.getppid() != parent_pid:  # the parent died before prctl took effect
-        os.kill(os.getpid(), signal.SIGTERM)
 
 
 class LatenessRecord:

@@ -260,7 +260,7 @@ def server_child_main(argv: Sequence[str]) -> int:
     configure_logging(settings.log_level)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if args.parent:
-        from rt_controller.rt_process import die_with_parent
+        from shared.process import die_with_parent
 
         die_with_parent(args.parent)
     from rt_controller.ads.server import AdsServerConfig, run_server

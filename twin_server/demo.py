@@ -9,6 +9,7 @@ browser until Ctrl-C, or stops them at once with ``--no-wait``.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import queue
@@ -29,6 +30,7 @@ from typing import Any, TextIO
 import httpx
 
 from shared.errors import ContourTwinError
+from shared.process import die_with_parent
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 STANDARD = PROJECT_ROOT / "twin_server" / "toolpath" / "standard"
@@ -51,19 +53,6 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-_PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent() -> None:
-    """In the child before exec (Linux): SIGTERM when the parent dies, even by SIGKILL, so that
-    no rt_controller (a SCHED_FIFO loop) outlives the command that started it."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-
-
 class Child:
     """A child process whose output is echoed to a log file and scanned for a ready line."""
 
@@ -78,7 +67,9 @@ class Child:
             stderr=subprocess.STDOUT,
             text=True,
             bufsize=1,
-            preexec_fn=_die_with_parent,
+            # SIGTERM when this process dies, even by SIGKILL: no rt_controller (a SCHED_FIFO
+            # loop) outlives the command that started it.
+            preexec_fn=functools.partial(die_with_parent, os.getpid()),
         )
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
