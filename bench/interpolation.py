@@ -53,6 +53,7 @@ from twin_server.toolpath import (  # noqa: E402
     load_toolpath,
     standard_toolpath_names,
 )
+from twin_server.toolpath.designs import RANDOM_KINDS, random_path  # noqa: E402
 
 MACHINE = ROOT / "machines" / "well_damped_ac_head.toml"
 BOUND_STEP_M = 2.5e-4  # arc-length spacing of the waypoints handed to TOPP-RA
@@ -137,42 +138,6 @@ def time_optimal_bound_s(
     if sd is None or not np.all(np.isfinite(sd)):
         raise RuntimeError("TOPP-RA found no feasible parameterisation")
     return float(np.sum(2.0 * np.diff(grid_s) / (sd[:-1] + sd[1:])))
-
-
-def random_path(seed: int, kind: str, n: int = 10) -> DualNurbsPath:
-    """A seeded random dual NURBS: random-walk tip (~10 mm steps), tilting and turning tool.
-
-    ``kind``: ``"tilted"`` (tilt 0.05-0.6 rad, either sign: passes near A = 0 where the sign
-    changes), ``"start-vertical"`` (the first pose along the C axis), ``"near"`` (passes within
-    0.5-5 mrad of the C axis) or ``"through"`` (the orientation passes exactly through it: the tilt
-    stays in one plane and changes sign). Feed 10-250 mm/s.
-    """
-    rng = np.random.default_rng(seed)
-    tips = np.cumsum(rng.normal(scale=0.01, size=(n, 3)), axis=0)
-    tilt = rng.uniform(0.05, 0.6, n) * rng.choice([-1.0, 1.0], n)
-    azimuth = np.cumsum(rng.normal(scale=0.5, size=n))
-    if kind == "start-vertical":
-        tilt[0] = 0.0
-    elif kind == "through":
-        azimuth[:] = azimuth[0]
-        tilt = np.linspace(-1.0, 1.0, n) * rng.uniform(0.1, 0.5) + rng.normal(scale=0.05, size=n)
-    oris = np.stack(
-        [np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), -np.cos(tilt)], axis=1
-    )
-    if kind == "near":
-        # Shift the tilt vectors so that their curve passes at a small distance from the axis.
-        k = n // 2
-        offset = oris[k, :2] - rng.uniform(5e-4, 5e-3) * np.array([1.0, 0.0])
-        oris[:, :2] -= offset
-        oris /= np.linalg.norm(oris, axis=1)[:, None]
-    feed = float(rng.uniform(0.01, 0.25))
-    x = np.linspace(0.0, 1.0, n)
-    bt = make_interp_spline(x, tips, k=3)
-    bo = make_interp_spline(x, oris, k=3)
-    return DualNurbsPath(Nurbs(3, bt.t, bt.c), Nurbs(3, bo.t, bo.c), OrientationForm.VECTOR, feed)
-
-
-RANDOM_KINDS = ("tilted", "start-vertical", "near", "through")
 
 
 def random_ratios(machine: Machine, count: int) -> tuple[list[float], int, int, float]:

@@ -6,44 +6,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.interpolate import make_interp_spline
 
 from shared.axes import Axis
 from shared.machine import Machine
 from twin_server.interpolation import InterpolationOptions, check_limits, interpolate
 from twin_server.interpolation.arclength import ArcLengthTable
 from twin_server.interpolation.schedule import PathGrid, PoseEvaluator
-from twin_server.toolpath import DualNurbsPath, Nurbs, OrientationForm
+from twin_server.toolpath.designs import RANDOM_KINDS, random_path
 
-KINDS = ("tilted", "start-vertical", "near", "through")
+KINDS = RANDOM_KINDS
 # Seeds of the bench's random paths whose C curve left the +-720 deg travel on the principal
 # start branch (the first part of issue 15): C spans 637..952 deg there.
 LEFT_TRAVEL = (13, 37, 80)
-
-
-def random_path(seed: int, kind: str, n: int = 10) -> DualNurbsPath:
-    """Random-walk tip (~10 mm steps), tool tilting up to 0.6 rad; ``kind`` as in the bench."""
-    rng = np.random.default_rng(seed)
-    tips = np.cumsum(rng.normal(scale=0.01, size=(n, 3)), axis=0)
-    tilt = rng.uniform(0.05, 0.6, n) * rng.choice([-1.0, 1.0], n)
-    azimuth = np.cumsum(rng.normal(scale=0.5, size=n))
-    if kind == "start-vertical":
-        tilt[0] = 0.0
-    elif kind == "through":
-        azimuth[:] = azimuth[0]
-        tilt = np.linspace(-1.0, 1.0, n) * rng.uniform(0.1, 0.5) + rng.normal(scale=0.05, size=n)
-    oris = np.stack(
-        [np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), -np.cos(tilt)], axis=1
-    )
-    if kind == "near":
-        k = n // 2
-        oris[:, :2] -= oris[k, :2] - rng.uniform(5e-4, 5e-3) * np.array([1.0, 0.0])
-        oris /= np.linalg.norm(oris, axis=1)[:, None]
-    feed = float(rng.uniform(0.01, 0.25))
-    x = np.linspace(0.0, 1.0, n)
-    bt = make_interp_spline(x, tips, k=3)
-    bo = make_interp_spline(x, oris, k=3)
-    return DualNurbsPath(Nurbs(3, bt.t, bt.c), Nurbs(3, bo.t, bo.c), OrientationForm.VECTOR, feed)
 
 
 @pytest.mark.parametrize("seed", range(8))

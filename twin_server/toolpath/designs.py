@@ -12,7 +12,9 @@ they were made, and a test checks that it still makes the same. Regenerate with
   swings between 5 and 25 deg while C turns a full revolution; exact rational quadratic circles.
 - ``circle``: ISO 230-4 circular test, r = 20 mm, tool at a constant 10 deg tilt.
 
-All at the paper's feed of 50 mm/s.
+All at the paper's feed of 50 mm/s. :func:`random_path` makes seeded random paths (not shipped)
+that start vertical, pass near or through the rotary singularity, for the interpolation bench and
+its tests.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.interpolate import make_lsq_spline
+from scipy.interpolate import make_interp_spline, make_lsq_spline
 
 from shared.units import M_PER_MM, RAD_PER_DEG
 from twin_server.toolpath.loader import STANDARD_DIR
@@ -146,6 +148,43 @@ DESIGNS: dict[str, Callable[[], Toolpath]] = {
     "cone-frustum": cone_frustum,
     "circle": circle,
 }
+
+
+RANDOM_KINDS = ("tilted", "start-vertical", "near", "through")
+"""The kinds of :func:`random_path` (bench/interpolation.py cycles through them by seed)."""
+
+
+def random_path(seed: int, kind: str, n: int = 10) -> DualNurbsPath:
+    """A seeded random dual NURBS: random-walk tip (~10 mm steps), tilting and turning tool.
+
+    ``kind``: ``"tilted"`` (tilt 0.05-0.6 rad, either sign: passes near A = 0 where the sign
+    changes), ``"start-vertical"`` (the first pose along the C axis), ``"near"`` (passes within
+    0.5-5 mrad of the C axis) or ``"through"`` (the orientation passes exactly through it: the tilt
+    stays in one plane and changes sign). Feed 10-250 mm/s.
+    """
+    rng = np.random.default_rng(seed)
+    tips = np.cumsum(rng.normal(scale=0.01, size=(n, 3)), axis=0)
+    tilt = rng.uniform(0.05, 0.6, n) * rng.choice([-1.0, 1.0], n)
+    azimuth = np.cumsum(rng.normal(scale=0.5, size=n))
+    if kind == "start-vertical":
+        tilt[0] = 0.0
+    elif kind == "through":
+        azimuth[:] = azimuth[0]
+        tilt = np.linspace(-1.0, 1.0, n) * rng.uniform(0.1, 0.5) + rng.normal(scale=0.05, size=n)
+    oris = np.stack(
+        [np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), -np.cos(tilt)], axis=1
+    )
+    if kind == "near":
+        # Shift the tilt vectors so that their curve passes at a small distance from the axis.
+        k = n // 2
+        offset = oris[k, :2] - rng.uniform(5e-4, 5e-3) * np.array([1.0, 0.0])
+        oris[:, :2] -= offset
+        oris /= np.linalg.norm(oris, axis=1)[:, None]
+    feed = float(rng.uniform(0.01, 0.25))
+    x = np.linspace(0.0, 1.0, n)
+    bt = make_interp_spline(x, tips, k=3)
+    bo = make_interp_spline(x, oris, k=3)
+    return DualNurbsPath(Nurbs(3, bt.t, bt.c), Nurbs(3, bo.t, bo.c), OrientationForm.VECTOR, feed)
 
 
 def write_standard_files(directory: Path = STANDARD_DIR) -> list[Path]:
