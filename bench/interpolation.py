@@ -39,13 +39,12 @@ sys.path.insert(0, str(ROOT))
 from shared.machine import Machine  # noqa: E402
 from shared.machine_file import load_machine  # noqa: E402
 from twin_server.interpolation import (  # noqa: E402
-    ArcLengthTable,
     Interpolation,
     InterpolationOptions,
     check_limits,
     interpolate,
 )
-from twin_server.interpolation.schedule import PathGrid, PoseEvaluator  # noqa: E402
+from twin_server.interpolation.interpolator import path_grid  # noqa: E402
 from twin_server.toolpath import (  # noqa: E402
     DualNurbsPath,
     Nurbs,
@@ -83,20 +82,8 @@ def time_optimal_bound_s(
     path: DualNurbsPath, machine: Machine, opts: InterpolationOptions
 ) -> float:
     """TOPP-RA minimum time of ``path`` under velocity/acceleration limits only, s."""
-    table = ArcLengthTable.build(path.tip, opts.table_step_m)
-    evaluator = PoseEvaluator.build(path)
     # The axes as the interpolator commands them (C planned near the singularity).
-    grid = PathGrid.sample(
-        path,
-        evaluator,
-        table,
-        machine.kinematics,
-        opts.grid_step_m,
-        opts.singularity_cone_rad,
-        opts.orientation_tolerance_rad,
-        opts.grid_refine_max,
-        opts.max_grid_points,
-    )
+    table, evaluator, grid = path_grid(path, machine, opts)
     n = int(np.ceil(table.length_m / BOUND_STEP_M))
     s = np.linspace(0.0, table.length_m, n + 1)
     tip, ori = evaluator.pose(table.u_of_s(s))

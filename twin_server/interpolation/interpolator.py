@@ -533,6 +533,27 @@ def _no_schedule(
     )
 
 
+def path_grid(
+    path: DualNurbsPath, machine: Machine, opts: InterpolationOptions
+) -> tuple[ArcLengthTable, PoseEvaluator, PathGrid]:
+    """The arc-length table, the pose evaluator and the grid of commanded axes (C planned near
+    the singularity, refined where the rotary axes turn fast) that :func:`interpolate` plans on."""
+    table = ArcLengthTable.build(path.tip, opts.table_step_m)
+    evaluator = PoseEvaluator.build(path)
+    grid = PathGrid.sample(
+        path,
+        evaluator,
+        table,
+        machine.kinematics,
+        opts.grid_step_m,
+        opts.singularity_cone_rad,
+        opts.orientation_tolerance_rad,
+        opts.grid_refine_max,
+        opts.max_grid_points,
+    )
+    return table, evaluator, grid
+
+
 def interpolate(
     path: DualNurbsPath, machine: Machine, options: InterpolationOptions | None = None
 ) -> Interpolation:
@@ -576,19 +597,7 @@ def interpolate(
     lim = _channel_limits(machine, feed, tip_acc, tip_jerk, opts.limit_margin)
 
     full = _channel_limits(machine, feed, tip_acc, tip_jerk, 0.0)
-    table = ArcLengthTable.build(path.tip, opts.table_step_m)
-    evaluator = PoseEvaluator.build(path)
-    grid = PathGrid.sample(
-        path,
-        evaluator,
-        table,
-        machine.kinematics,
-        opts.grid_step_m,
-        opts.singularity_cone_rad,
-        opts.orientation_tolerance_rad,
-        opts.grid_refine_max,
-        opts.max_grid_points,
-    )
+    table, evaluator, grid = path_grid(path, machine, opts)
     planner = _Planner(grid, lim, opts, dt, tip_acc, tip_jerk)
     speed_tol = 0.5 * opts.limit_margin + 1e-4
 
