@@ -4,10 +4,12 @@ For each standard toolpath (``s-curve``, ``cone-frustum``, ``circle``, all at 50
 ``machines/well_damped_ac_head.toml`` it interpolates the path (jerk limits on), checks every
 limit, and computes a time-optimal lower bound for the same path under the same velocity and
 acceleration limits with TOPP-RA (toppra): programmed feed and chord-error speed bound on the
-path speed, per-axis velocity and acceleration of X, Y, Z, A, C, tool-tip acceleration (each
-Cartesian component, a relaxation of the norm the interpolator bounds). No jerk limit, no planning
-margin: the bound is below any feasible schedule. Throughput is measured on a 100 s helix with a
-swaying tool (the target: >= 2,000,000 cycles of compute per CPU second, i.e. <= 25 ms for 100 s).
+path speed, per-axis velocity and acceleration of X, Y, Z, A, C, and the norm of the tool-tip
+acceleration (a 32-sided polygon around the disc, so still a relaxation; until issue 15's third
+part each Cartesian component, which let the tip use up to sqrt(2) of its limit in the plane of
+the curve). No jerk limit, no planning margin: the bound is below any feasible schedule.
+Throughput is measured on a 100 s helix with a swaying tool (the target: >= 2,000,000 cycles of
+compute per CPU second, i.e. <= 25 ms for 100 s).
 ``--random N`` adds N seeded random dual-NURBS paths near the rotary singularity (ratio median,
 p90 and max; a path without a schedule is printed with the error that says why).
 
@@ -57,6 +59,42 @@ from twin_server.toolpath.designs import RANDOM_KINDS, random_path  # noqa: E402
 MACHINE = ROOT / "machines" / "well_damped_ac_head.toml"
 BOUND_STEP_M = 2.5e-4  # arc-length spacing of the waypoints handed to TOPP-RA
 BOUND_GRIDPOINTS = 4000
+TIP_NORM_DIRECTIONS = 32
+"""Facets of the polygon that stands for the disc |tip acceleration| <= a_max in the bound: an
+outer polygon (a relaxation by at most 1 / cos(pi / 32) - 1 = 0.48 %), so the bound stays below
+any schedule that holds the norm."""
+
+
+class TipAccelerationNormConstraint(toppra.constraint.LinearConstraint):
+    """``|P' s_dd + P'' s_d²| <= a_max`` for the tip joints of the bound's path (a polygon).
+
+    The tip acceleration lies in the plane of the tangent T and the normal N of the spline at
+    each grid point, so the disc is cut by the lines ``(cos t T + sin t N) . a <= a_max``.
+    """
+
+    def __init__(self, tip_joints: slice, a_max: float) -> None:
+        super().__init__()
+        self.tip_joints = tip_joints
+        self.a_max = a_max
+
+    def compute_constraint_params(self, path, gridpoints):  # type: ignore[no-untyped-def]
+        ps = np.asarray(path(gridpoints, 1))[:, self.tip_joints]
+        pss = np.asarray(path(gridpoints, 2))[:, self.tip_joints]
+        t = ps / np.linalg.norm(ps, axis=1)[:, None]
+        normal = pss - np.einsum("ij,ij->i", pss, t)[:, None] * t
+        nn = np.linalg.norm(normal, axis=1)
+        # A straight stretch has no normal: any unit vector across the tangent will do.
+        other = np.where(np.abs(t[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        fallback = other - np.einsum("ij,ij->i", other, t)[:, None] * t
+        normal = np.where(nn[:, None] > 1e-9, normal, fallback)
+        normal /= np.linalg.norm(normal, axis=1)[:, None]
+        theta = 2.0 * np.pi * np.arange(TIP_NORM_DIRECTIONS) / TIP_NORM_DIRECTIONS
+        f = (
+            np.cos(theta)[None, :, None] * t[:, None, :]
+            + np.sin(theta)[None, :, None] * (normal[:, None, :])
+        )
+        g = np.full((gridpoints.size, TIP_NORM_DIRECTIONS), self.a_max)
+        return ps, pss, np.zeros_like(ps), f, g, None, None
 
 
 def helix_path(duration_s: float = 100.0, feed_m_per_s: float = 0.05) -> DualNurbsPath:
@@ -98,7 +136,8 @@ def time_optimal_bound_s(
     feed = path.feed_m_per_s * opts.feed_override
     big = 1e3
     vmax = np.concatenate([machine.limit_array("velocity_max"), [feed], [big] * 3])
-    amax = np.concatenate([machine.limit_array("acceleration_max"), [tip_acc], [tip_acc] * 3])
+    # The tip's own joints get no box: its acceleration norm is the polygon constraint below.
+    amax = np.concatenate([machine.limit_array("acceleration_max"), [tip_acc], [big] * 3])
     # Chord error: v <= 2/dt sqrt(2 rho delta - delta^2) on the path speed (joint 5).
     dt = machine.cycle_time_s
     delta = opts.chord_error_max_m
@@ -118,6 +157,7 @@ def time_optimal_bound_s(
     constraints = [
         toppra.constraint.JointVelocityConstraintVarying(vlim),
         toppra.constraint.JointAccelerationConstraint(np.column_stack([-amax, amax])),
+        TipAccelerationNormConstraint(slice(6, 9), tip_acc),
     ]
     algo = toppra.algorithm.TOPPRA(constraints, spline, gridpoints=grid_s)
     result = algo.compute_parameterization(0.0, 0.0)

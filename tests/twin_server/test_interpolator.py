@@ -21,9 +21,11 @@ from twin_server.interpolation import (
     interpolate,
 )
 from twin_server.interpolation.arclength import SpanPolynomials
+from twin_server.interpolation.kernels import phase_plane_into
 from twin_server.interpolation.schedule import (
+    CHORD_K,
+    CHORD_U,
     PoseEvaluator,
-    acceleration_scans,
     erode,
     jerk_filter,
 )
@@ -363,21 +365,68 @@ def test_pose_evaluator_matches_the_curves() -> None:
         assert_allclose(ori, ref_ori, atol=1e-12)
 
 
-def test_acceleration_scans_match_a_sequential_pass() -> None:
+def _phase_plane(
+    cap: np.ndarray,
+    dq: np.ndarray,
+    ddq: np.ndarray,
+    curvature: np.ndarray,
+    acc: np.ndarray,
+    acc_tip: float,
+    share: np.ndarray,
+    h: float,
+) -> np.ndarray:
+    x = np.empty(cap.size)
+    phase_plane_into(
+        cap, dq, ddq, curvature, acc, acc_tip, CHORD_U, CHORD_K, share, h, np.empty(cap.size), x
+    )
+    return x
+
+
+def test_phase_plane_on_a_line_is_the_textbook_pass() -> None:
+    # Only X moves, along the path (dX/ds = 1) and straight: the allowed acceleration is
+    # share * min(a_X, a_tip) everywhere, and the passes are the classic backward/forward ones.
     rng = np.random.default_rng(7)
     n, h = 400, 1e-4
     cap = rng.uniform(0.0, 4e-3, n) ** 1.5 + 1e-6
-    a_max = rng.uniform(0.5, 2.0, n)
-    x = acceleration_scans(cap, a_max, h)
-    # The textbook backward/forward pass, one point at a time.
+    share = rng.uniform(0.5, 1.0, n)
+    dq = np.zeros((5, n))
+    dq[0] = 1.0
+    acc = np.array([1.5, 2.0, 2.0, 10.0, 20.0])
+    x = _phase_plane(cap, dq, np.zeros((5, n)), np.zeros(n), acc, 2.0, share, h)
+    a = share * 1.5
     ref = cap.copy()
     ref[0] = ref[-1] = 0.0
-    a_int = np.minimum(a_max[:-1], a_max[1:])
-    for i in range(1, n):
-        ref[i] = min(ref[i], ref[i - 1] + 2 * a_int[i - 1] * h)
     for i in range(n - 2, -1, -1):
-        ref[i] = min(ref[i], ref[i + 1] + 2 * a_int[i] * h)
+        ref[i] = min(ref[i], ref[i + 1] + 2 * a[i] * h)
+    for i in range(n - 1):
+        ref[i + 1] = min(ref[i + 1], ref[i] + 2 * a[i] * h)
     assert_allclose(x, ref, rtol=1e-9, atol=1e-15)
+
+
+def test_phase_plane_holds_the_signed_limits_and_uses_them() -> None:
+    # Random signed path derivatives: every cell's tangential acceleration keeps every axis and
+    # the tip's norm inside the limits at the cell's start (the collocation TOPP-RA uses), and
+    # where the curvature term helps, the profile brakes harder than the magnitudes would allow.
+    rng = np.random.default_rng(11)
+    n, h = 600, 2e-4
+    cap = np.full(n, 0.01)
+    dq = rng.normal(scale=1.0, size=(5, n))
+    ddq = rng.normal(scale=40.0, size=(5, n))
+    curvature = rng.uniform(0.0, 30.0, n)
+    acc = np.array([2.0, 2.0, 2.0, 12.0, 25.0])
+    share = np.ones(n)
+    x = _phase_plane(cap, dq, ddq, curvature, acc, 2.0, share, h)
+    assert x[0] == 0.0 and x[-1] == 0.0
+    assert np.all(x >= 0.0) and np.all(x <= cap)
+    u = np.diff(x) / (2 * h)
+    axis_acc = ddq[:, :-1] * x[:-1] + dq[:, :-1] * u
+    assert np.all(np.abs(axis_acc) <= acc[:, None] * (1 + 1e-9) + 1e-12)
+    tip = np.hypot(u, curvature[:-1] * x[:-1])
+    assert np.all(tip <= 2.0 * (1 + 1e-9))
+    # The same path under the sign-blind bound |q''| x + |q'| |u| <= a: at least one cell uses
+    # more tangential acceleration than that bound allows (the signs are what TOPP-RA exploits).
+    blind = (acc[:, None] - np.abs(ddq[:, :-1]) * x[:-1]) / np.abs(dq[:, :-1])
+    assert np.any(np.abs(u) > blind.min(axis=0) * (1 + 1e-6))
 
 
 def test_erode_caps_each_neighbourhood() -> None:

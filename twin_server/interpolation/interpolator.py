@@ -1,9 +1,9 @@
 """NURBS direct interpolation at the machine's cycle time: ``interpolate`` and its result types.
 
 Pipeline (docs/interpolation.md): arc-length table -> path grid with axis derivatives dq/ds
-(refined near the rotary singularity, C moved into its travel) -> limit curve -> acceleration
-scans, time sampling, moving-average jerk filter -> local repair rounds until every limit holds
--> per-cycle pose and axis commands.
+(refined near the rotary singularity, C moved into its travel) -> limit curve -> phase-plane
+passes (signed acceleration limits at the actual speed), time sampling, moving-average jerk
+filter -> local repair rounds until every limit holds -> per-cycle pose and axis commands.
 """
 
 from __future__ import annotations
@@ -31,13 +31,12 @@ from twin_server.interpolation.schedule import (
     ChannelLimits,
     PathGrid,
     PoseEvaluator,
-    acceleration_scans,
     binding_limit,
     erode,
     jerk_filter,
     limit_curve,
+    phase_plane,
     sample_in_time,
-    tangential_bound,
 )
 from twin_server.interpolation.singularity import deviation_rad
 from twin_server.toolpath.nurbs import DualNurbsPath
@@ -354,9 +353,7 @@ class _Planner:
         the cap down over the filter's reach at that spot only (docs/interpolation.md).
         """
         g = self.grid
-        x_cap = self.x_base * self.repair_x
-        a_cap = tangential_bound(g, self.limits, x_cap, self.window_s) * self.repair_a
-        x = acceleration_scans(x_cap, a_cap, g.h)
+        x = phase_plane(g, self.limits, self.x_base * self.repair_x, self.repair_a)
         s_k = sample_in_time(g.s, x, self.dt_s, self.options.max_cycles)
         return jerk_filter(s_k, self.m)
 

@@ -316,3 +316,179 @@ def sample_into(
             pos = best
         best = pos
         out[k] = pos
+
+
+@numba.njit(cache=True)
+def signed_derivatives_into(q: Array, h: float, dq: Array, ddq: Array) -> None:
+    """Signed first and second derivatives of ``q (5, N)`` along a uniform grid of step h into
+    ``dq, ddq (5, N)``: central differences (the rows of :func:`grid_derivatives_into` before
+    their absolute values); the ends copy their nearest interior value."""
+    rows, n = q.shape
+    c1 = 0.5 / h
+    c2 = 1.0 / (h * h)
+    for r in range(rows):
+        x = q[r]
+        for i in range(1, n - 1):
+            dq[r, i] = (x[i + 1] - x[i - 1]) * c1
+            ddq[r, i] = (x[i + 1] - 2.0 * x[i] + x[i - 1]) * c2
+        dq[r, 0] = dq[r, 1]
+        dq[r, n - 1] = dq[r, n - 2]
+        ddq[r, 0] = ddq[r, 1]
+        ddq[r, n - 1] = ddq[r, n - 2]
+
+
+@numba.njit(cache=True)
+def _acceleration_rows(
+    i: int,
+    dq: Array,
+    ddq: Array,
+    curvature: Array,
+    acc_axes: Array,
+    acc_tip: float,
+    chord_u: Array,
+    chord_k: Array,
+    share: float,
+    hi0: Array,
+    hi1: Array,
+    lo0: Array,
+    lo1: Array,
+) -> int:
+    """The tangential accelerations ``u`` allowed at grid point i and squared speed x, as lines
+    ``lo0[k] + lo1[k] x <= u <= hi0[k] + hi1[k] x``; returns how many.
+
+    Axis c: ``|q''_c x + q'_c u| <= share a_c`` (signed: the path's own curvature may help or
+    hinder). Tool tip: ``|u| + chord_k kappa x / chord_u <= share a_tip / chord_u`` per chord of
+    the disc ``u² + (kappa x)² <= a_tip²`` (an inner polygon: never over the norm)."""
+    k = 0
+    for c in range(dq.shape[0]):
+        d = dq[c, i]
+        if abs(d) < 1e-12:
+            continue  # no tangential share: |q'' x| <= a is in the limit curve
+        room = share * acc_axes[c] / abs(d)
+        slope = -ddq[c, i] / d
+        hi0[k] = room
+        hi1[k] = slope
+        lo0[k] = -room
+        lo1[k] = slope
+        k += 1
+    kap = curvature[i]
+    for j in range(chord_u.size):
+        room = share * acc_tip / chord_u[j]
+        slope = chord_k[j] * kap / chord_u[j]
+        hi0[k] = room
+        hi1[k] = -slope
+        lo0[k] = -room
+        lo1[k] = slope
+        k += 1
+    return k
+
+
+@numba.njit(cache=True)
+def _largest_controllable(
+    cap: float,
+    count: int,
+    hi0: Array,
+    hi1: Array,
+    lo0: Array,
+    lo1: Array,
+    next_x: float,
+    h: float,
+) -> float:
+    """The largest ``x <= cap`` with an allowed ``u`` that reaches at most ``next_x`` over the
+    cell (``x + 2 h u <= next_x``). The gap (lowest upper line minus highest lower line) is
+    concave in x, so Newton steps on its active lines from the right reach the root in a few
+    steps (lines: exactly)."""
+    x = cap
+    brake0 = next_x / (2.0 * h)
+    brake1 = -1.0 / (2.0 * h)
+    for _ in range(64):
+        upper = brake0 + brake1 * x
+        u0 = brake0
+        u1 = brake1
+        for k in range(count):
+            v = hi0[k] + hi1[k] * x
+            if v < upper:
+                upper = v
+                u0 = hi0[k]
+                u1 = hi1[k]
+        lower = -1e300
+        l0 = 0.0
+        l1 = 0.0
+        for k in range(count):
+            v = lo0[k] + lo1[k] * x
+            if v > lower:
+                lower = v
+                l0 = lo0[k]
+                l1 = lo1[k]
+        if upper >= lower - 1e-12 * (abs(upper) + abs(lower)):
+            return x
+        slope = u1 - l1
+        if slope >= 0.0:
+            return 0.0  # infeasible at every smaller x too (the gap is concave)
+        nxt = (l0 - u0) / slope
+        if nxt >= x:
+            nxt = x * (1.0 - 1e-12)
+        if nxt <= 0.0:
+            return 0.0
+        x = nxt
+    return x
+
+
+@numba.njit(cache=True)
+def phase_plane_into(
+    x_cap: Array,
+    dq: Array,
+    ddq: Array,
+    curvature: Array,
+    acc_axes: Array,
+    acc_tip: float,
+    chord_u: Array,
+    chord_k: Array,
+    share: Array,
+    h: float,
+    controllable: Array,
+    out: Array,
+) -> None:
+    """Time-optimal squared speed ``out (N,)`` under ``x_cap (N,)`` and the signed acceleration
+    limits, at rest at both ends: a backward pass for the largest speeds from which the rest of
+    the path can still be braked (``controllable (N,)``), then a forward pass at the largest
+    allowed acceleration (the reachability form of TOPP-RA, one grid point at a time: each
+    point's constraints are lines in (x, u), see :func:`_acceleration_rows`).
+
+    ``dq, ddq (5, N)``: signed dq/ds, d²q/ds² of the axes; ``curvature (N,)`` of the tool tip;
+    ``acc_axes (5,)``, ``acc_tip``: acceleration limits; ``share (N,)``: factor on every
+    acceleration limit at each point (the repairs'); u = dv/dt is constant over a cell, so
+    ``x[i+1] = x[i] + 2 h u[i]``.
+    """
+    n = x_cap.size
+    width = dq.shape[0] + chord_u.size
+    hi0 = np.empty(width)
+    hi1 = np.empty(width)
+    lo0 = np.empty(width)
+    lo1 = np.empty(width)
+    controllable[n - 1] = 0.0
+    for i in range(n - 2, -1, -1):
+        count = _acceleration_rows(
+            i, dq, ddq, curvature, acc_axes, acc_tip, chord_u, chord_k, share[i], hi0, hi1, lo0, lo1
+        )
+        controllable[i] = _largest_controllable(
+            x_cap[i], count, hi0, hi1, lo0, lo1, controllable[i + 1], h
+        )
+    controllable[0] = 0.0
+    out[0] = 0.0
+    for i in range(n - 1):
+        count = _acceleration_rows(
+            i, dq, ddq, curvature, acc_axes, acc_tip, chord_u, chord_k, share[i], hi0, hi1, lo0, lo1
+        )
+        x = out[i]
+        upper = 1e300
+        for k in range(count):
+            v = hi0[k] + hi1[k] * x
+            if v < upper:
+                upper = v
+        nxt = x + 2.0 * h * upper
+        if nxt > controllable[i + 1]:
+            nxt = controllable[i + 1]
+        if nxt < 0.0:
+            nxt = 0.0
+        out[i + 1] = nxt

@@ -1,4 +1,4 @@
-"""Feed scheduling on an arc-length grid: limit curve, acceleration scans, jerk filter, repair.
+"""Feed scheduling on an arc-length grid: limit curve, phase-plane passes, jerk filter, repair.
 
 Everything here is vectorised over the grid or the cycles or compiled (``kernels``); the only
 Python loops run over a handful of erosion widths (repairs) and over repair rounds. Notation:
@@ -23,8 +23,10 @@ from twin_server.interpolation.arclength import ArcLengthTable
 from twin_server.interpolation.kernels import (
     grid_derivatives_into,
     neighbour_max_inplace,
+    phase_plane_into,
     pose_into,
     sample_into,
+    signed_derivatives_into,
 )
 from twin_server.interpolation.options import InterpolationError
 from twin_server.interpolation.singularity import RotaryCommand
@@ -37,11 +39,16 @@ N_CHANNELS = 1 + N_AXES
 REFINE_ROTARY_STEP_RAD = 0.02
 """A or C steps larger than this between grid points get resampled (see _refine_rotary)."""
 _REFINE = 16
-# Shares of each limit given to the parts of the motion that grow with speed (curvature terms);
-# the rest is left for the tangential acceleration and jerk. See docs/interpolation.md.
-ETA_ACC = 0.7  # |q''| v² <= ETA_ACC a_max
-ETA_JERK = 0.4  # |q'''| v³ <= ETA_JERK j_max
-ETA_MIXED = 0.3  # 3 |q''| v |a_t| <= ETA_MIXED j_max
+# The limit curve holds each channel's curvature terms at constant speed, |q''| v² <= a_max and
+# |q'''| v³ <= j_max; the tangential acceleration is bounded at the actual speed by the
+# phase-plane passes, the tangential jerk by the jerk filter and the repairs (see the docs).
+TIP_CHORDS = 3
+"""Chords of the quarter circle that stand for the tool-tip disc a_t² + (kappa v²)² <= a_max² in
+the phase-plane passes: an inner polygon, 1 - cos(pi / 12) = 3.4 % inside the norm at worst."""
+_CHORD_MID = (np.arange(TIP_CHORDS) + 0.5) * (0.5 * np.pi / TIP_CHORDS)
+_CHORD_COS = math.cos(0.25 * np.pi / TIP_CHORDS)
+CHORD_U = np.cos(_CHORD_MID) / _CHORD_COS  # chord: CHORD_U |a_t| + CHORD_K kappa v² <= a_max
+CHORD_K = np.sin(_CHORD_MID) / _CHORD_COS
 # Erosion widths are rounded up to these grid counts (ratio <= 1.25), one minimum filter each.
 _WIDTH_LEVELS = np.unique(
     np.concatenate([np.arange(0, 9), np.round(8 * 1.25 ** np.arange(1, 40))]).astype(np.int64)
@@ -133,6 +140,9 @@ class PathGrid:
         neighbours. Units: 1, 1/m, 1/m² for the tip and linear axes; rad/m, rad/m², rad/m³ for A, C.
     curvature : ndarray, shape (N,)
         Tool-tip curvature, 1/m.
+    dq, ddq : ndarray, shape (5, N)
+        Signed ``dq/ds`` and ``d²q/ds²`` of the axes X, Y, Z, A, C at each point (no neighbour
+        maximum): the phase-plane passes bound the tangential acceleration with them.
     rotary : RotaryCommand
         C along the path, planned near the singularity (module ``singularity``); every axis
         command of this path comes from its :meth:`~RotaryCommand.axes`.
@@ -147,6 +157,8 @@ class PathGrid:
     d2: Array
     d3: Array
     curvature: Array
+    dq: Array
+    ddq: Array
     rotary: RotaryCommand
     rotary_rate: Array
 
@@ -213,13 +225,17 @@ class PathGrid:
         d1 = np.empty((N_CHANNELS, n + 1))
         d2 = np.empty((N_CHANNELS, n + 1))
         d3 = np.empty((N_CHANNELS, n + 1))
-        grid_derivatives_into(tip.T, np.ascontiguousarray(q.T), h, d1, d2, d3)
+        q_rows = np.ascontiguousarray(q.T)
+        grid_derivatives_into(tip.T, q_rows, h, d1, d2, d3)
+        dq = np.empty((N_AXES, n + 1))
+        ddq = np.empty((N_AXES, n + 1))
+        signed_derivatives_into(q_rows, h, dq, ddq)
         curvature = d2[0].copy()
         _refine_rotary(s, h, evaluator, table, rotary, d1, d2, d3)
         rotary_rate = np.maximum(d1[1 + Axis.A], d1[1 + Axis.C])
         for d in (d1, d2, d3):
             neighbour_max_inplace(d)
-        return cls(h, s, d1, d2, d3, curvature, rotary, rotary_rate)
+        return cls(h, s, d1, d2, d3, curvature, dq, ddq, rotary, rotary_rate)
 
 
 def _refine_rotary(
@@ -281,14 +297,15 @@ def limit_curve(grid: PathGrid, limits: ChannelLimits, chord_error_m: float, dt_
 
     The minimum of: the programmed feed (tip channel velocity), the chord-error bound
     ``v <= 2/dt sqrt(2 rho delta - delta²)`` on the largest curvature within a cycle's reach,
-    per-channel velocity ``|q'| v <= v_max``, the curvature share of the acceleration
-    ``|q''| v² <= ETA_ACC a_max`` and of the jerk ``|q'''| v³ <= ETA_JERK j_max``.
+    per-channel velocity ``|q'| v <= v_max``, acceleration ``|q''| v² <= a_max`` and jerk
+    ``|q'''| v³ <= j_max`` at constant speed (the terms that grow with speed; the tangential
+    motion is bounded by :func:`phase_plane`, the jerk filter and the repairs).
     """
     with np.errstate(divide="ignore", over="ignore"):
         # Powers are monotone: take the minimum over channels first, then the power (N values).
         vv = (limits.velocity[:, None] / grid.d1).min(axis=0)
-        xa = (ETA_ACC * limits.acceleration[:, None] / grid.d2).min(axis=0)
-        xj = np.cbrt((ETA_JERK * limits.jerk[:, None] / grid.d3).min(axis=0))
+        xa = (limits.acceleration[:, None] / grid.d2).min(axis=0)
+        xj = np.cbrt((limits.jerk[:, None] / grid.d3).min(axis=0))
         x = np.minimum(np.minimum(vv * vv, xa), xj * xj)
         # The chord of one cycle spans up to v dt of arc: use the largest curvature within reach.
         reach = math.ceil(float(limits.velocity[0]) * dt_s / grid.h) + 1
@@ -300,27 +317,6 @@ def limit_curve(grid: PathGrid, limits: ChannelLimits, chord_error_m: float, dt_
     # The programmed feed caps the planned path speed itself (d1 of the tip is 1 only to the
     # accuracy of the arc-length table).
     return np.minimum(np.minimum(x, x_chord), float(limits.velocity[0]) ** 2)
-
-
-def tangential_bound(grid: PathGrid, limits: ChannelLimits, x: Array, window_s: float) -> Array:
-    """Largest tangential acceleration ``(N,)`` m/s² at squared speeds up to ``x (N,)``.
-
-    Per channel the acceleration ``q'' v² + q' a_t`` and the jerk
-    ``q''' v³ + 3 q'' v a_t + q' j_t`` must stay within the limits, and the jerk filter of length
-    ``window_s`` turns a tangential acceleration ``a_t`` into a jerk up to ``2 a_t / window_s``.
-    """
-    sx = np.sqrt(x)
-    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-        inv_d1 = 1.0 / grid.d1
-        a_room = (limits.acceleration[:, None] - grid.d2 * x) * inv_d1
-        a_mixed = (ETA_MIXED / 3.0) * limits.jerk[:, None] / np.maximum(grid.d2 * sx, 1e-300)
-        a_t = np.minimum(a_room, a_mixed, out=a_room).min(axis=0)
-        j_room = grid.d3 * (x * sx)
-        j_room += grid.d2 * (3.0 * sx * a_t)
-        np.subtract(limits.jerk[:, None], j_room, out=j_room)
-        j_room *= inv_d1
-        j_t = j_room.min(axis=0)
-    return np.minimum(a_t, 0.5 * window_s * j_t)
 
 
 def erode(x: Array, half_width: IntArray) -> Array:
@@ -343,21 +339,32 @@ def erode(x: Array, half_width: IntArray) -> Array:
     return out
 
 
-def acceleration_scans(x_cap: Array, a_max: Array, h: float) -> Array:
-    """Fastest ``x (N,)`` under the cap with ``|dx/ds| <= 2 a_max``, at rest at both ends.
+def phase_plane(grid: PathGrid, limits: ChannelLimits, x_cap: Array, share: Array) -> Array:
+    """Fastest squared speed ``x (N,)`` under ``x_cap (N,)`` whose tangential acceleration keeps
+    every axis and the tool tip within ``share (N,)`` times its acceleration limit, at rest at
+    both ends (:func:`~twin_server.interpolation.kernels.phase_plane_into`).
 
-    Forward and backward passes, each a closed form: ``x_i = C_i + min_{j<=i}(cap_j - C_j)`` with
-    ``C`` the cumulative ``2 a h`` (a min-plus prefix scan, ``np.minimum.accumulate``).
+    Per axis the bound is signed, ``|q'' v² + q' a_t| <= a_max`` at the actual speed (the
+    constraint TOPP-RA holds), so the path's own curvature may help to brake or to accelerate;
+    the tool tip keeps the norm of its acceleration (:data:`TIP_CHORDS`).
     """
-    cap = x_cap.copy()
-    cap[0] = 0.0
-    cap[-1] = 0.0
-    a_int = np.minimum(a_max[:-1], a_max[1:])
-    c = np.concatenate(([0.0], np.cumsum(2.0 * h * a_int)))
-    fwd = c + np.minimum.accumulate(cap - c)
-    d = c[-1] - c  # cumulative from the end
-    bwd = d + np.minimum.accumulate((cap - d)[::-1])[::-1]
-    return np.maximum(np.minimum(fwd, bwd), 0.0)
+    x = np.empty(x_cap.size)
+    controllable = np.empty(x_cap.size)
+    phase_plane_into(
+        np.ascontiguousarray(x_cap),
+        grid.dq,
+        grid.ddq,
+        grid.curvature,
+        np.ascontiguousarray(limits.acceleration[1:]),
+        float(limits.acceleration[0]),
+        CHORD_U,
+        CHORD_K,
+        np.ascontiguousarray(share),
+        grid.h,
+        controllable,
+        x,
+    )
+    return x
 
 
 def sample_in_time(s: Array, x: Array, dt_s: float, max_cycles: int) -> Array:
@@ -422,10 +429,10 @@ def binding_limit(
             cands.append((v / d1, f"{names[ch]} velocity {v:.6g} {u}/s"))
         if d2 > 0.0:
             a = float(limits.acceleration[ch])
-            cands.append((math.sqrt(ETA_ACC * a / d2), f"{names[ch]} acceleration {a:.6g} {u}/s²"))
+            cands.append((math.sqrt(a / d2), f"{names[ch]} acceleration {a:.6g} {u}/s²"))
         if d3 > 0.0:
             j = float(limits.jerk[ch])
-            cands.append((float(np.cbrt(ETA_JERK * j / d3)), f"{names[ch]} jerk {j:.6g} {u}/s³"))
+            cands.append((float(np.cbrt(j / d3)), f"{names[ch]} jerk {j:.6g} {u}/s³"))
     kappa = float(grid.curvature[i])
     if kappa > 0.0 and 1.0 / kappa > chord_error_m:
         rho = 1.0 / kappa
