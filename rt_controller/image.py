@@ -18,10 +18,13 @@ published under the seqlock, so a reader never sees half of an update.
 
 from __future__ import annotations
 
+import functools
 import struct
+from collections.abc import Callable
 from multiprocessing import resource_tracker, shared_memory
 
-from shared.ads_contract import IMAGE_SIZE, ST_TWIN_STATUS, SYM_STATUS, symbol
+from rt_controller.layout import overlaps_status, status_range
+from shared.ads_contract import IMAGE_SIZE
 from shared.errors import ContractError
 
 HEADER_SIZE = 64
@@ -30,9 +33,8 @@ _U64 = struct.Struct("<Q")
 _SEQ_OFFSET = 0
 LOOP_HEARTBEAT_OFFSET = 8
 SERVER_HEARTBEAT_OFFSET = 16
-_STATUS = symbol(SYM_STATUS)
-_STATUS_START = HEADER_SIZE + _STATUS.offset
-_STATUS_END = _STATUS_START + ST_TWIN_STATUS.size
+# The status struct's bytes in the whole block (header included).
+_STATUS_START, _STATUS_END = (HEADER_SIZE + offset for offset in status_range())
 SEQLOCK_MAX_RETRIES = 10_000
 
 
@@ -90,7 +92,7 @@ class ProcessImage:
     # ------------------------------------------------------------------ raw access
     def read(self, offset: int, size: int) -> bytes:
         """Copy ``size`` bytes at image ``offset`` (the status struct is read consistently)."""
-        if offset < _STATUS.offset + ST_TWIN_STATUS.size and offset + size > _STATUS.offset:
+        if overlaps_status(offset, size):
             return self._read_with_status(offset, size)
         return bytes(self.image[offset : offset + size])
 
@@ -104,6 +106,11 @@ class ProcessImage:
 
     def set_u64(self, header_offset: int, value: int) -> None:
         _U64.pack_into(self.buf, header_offset, value)
+
+    def u64_setter(self, header_offset: int) -> Callable[[int], None]:
+        """``set_u64(header_offset, value)`` as one bound call, for a hot path (the server
+        stamps its heartbeat on every request)."""
+        return functools.partial(_U64.pack_into, self.buf, header_offset)
 
     # ------------------------------------------------------------------ status seqlock
     def publish_status(self, status_bytes: bytes | bytearray) -> None:

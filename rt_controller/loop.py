@@ -18,7 +18,8 @@ and publishes the sample, then the status. Without a record (underrun), on watch
 or a fault, the command comes from :class:`~rt_controller.hold.JerkLimitedStop` instead; in IDLE,
 DONE and HOLDING the plant keeps being stepped with the held command. The cyclic path allocates
 no containers, logs nothing and lets no exception escape: the image is read and written through
-``memoryview`` casts at offsets computed once from :mod:`shared.ads_contract`.
+``memoryview`` casts at the element indices :mod:`rt_controller.layout` computes once from the
+contract.
 """
 
 from __future__ import annotations
@@ -31,30 +32,15 @@ from collections.abc import Callable
 from rt_controller.hold import JerkLimitedStop
 from rt_controller.image import LOOP_HEARTBEAT_OFFSET, ProcessImage
 from rt_controller.lateness import LatenessWindow
+from rt_controller.layout import loop_indices
 from shared.ads_contract import (
-    COMMAND_CAPACITY,
     ERROR_TEXT_LEN,
-    SAMPLE_CAPACITY,
-    ST_TWIN_COMMAND,
-    ST_TWIN_CONTROL,
-    ST_TWIN_PARAMS,
-    ST_TWIN_SAMPLE,
     ST_TWIN_STATUS,
-    SYM_CMD_READ_INDEX,
-    SYM_CMD_WRITE_INDEX,
-    SYM_COMMANDS,
-    SYM_CONTROL,
-    SYM_HEARTBEAT,
-    SYM_PARAMS,
-    SYM_SAMPLE_READ_INDEX,
-    SYM_SAMPLE_WRITE_INDEX,
-    SYM_SAMPLES,
     CommandFlag,
     ControlCommand,
     LoopError,
     StatusFlag,
     TwinState,
-    symbol,
 )
 from shared.axes import N_AXES
 from shared.errors import ContractError
@@ -82,45 +68,6 @@ _HOLD_GEN = int(StatusFlag.HOLD_GENERATED)
 _CMD_LIMIT = int(StatusFlag.COMMAND_LIMIT)
 _LAST = int(CommandFlag.LAST)
 _U32_MAX = 0xFFFF_FFFF
-# Where _publish writes each ST_TwinStatus member: index into the u64/f64 view of the struct
-# (u32 members: index into the u32 view). Checked against the contract at construction.
-_STATUS_SLOTS = {
-    "nCycle": 0,
-    "nJobCycle": 1,
-    "nOverruns": 2,
-    "nLostCycles": 3,
-    "nSamplesLost": 4,
-    "fLateLast_us": 5,
-    "fLateMax_us": 6,
-    "fLateP99_us": 7,
-    "fComputeLast_us": 8,
-    "fComputeMax_us": 9,
-    "fAxisAct": 10,
-    "fTtpError": 15,
-    "fToriError": 16,
-    "eState": 34,
-    "nFlags": 35,
-    "nUnderruns": 36,
-    "nCmdFill": 37,
-    "nCommandAck": 38,
-    "nLastError": 39,
-    "nCmdLimitCycles": 40,
-}
-
-
-# ---------------------------------------------------------------------------- the loop
-def _index(name: str, size: int) -> int:
-    off = symbol(name).offset
-    if off % size:
-        raise ContractError(f"{name} at offset {off} is not {size}-byte aligned")
-    return off // size
-
-
-def _member_index(struct_type: object, name: str, size: int) -> int:
-    off = struct_type.member(name)[1]  # type: ignore[attr-defined]
-    if off % size:
-        raise ContractError(f"{name} at offset {off} is not {size}-byte aligned")
-    return int(off // size)
 
 
 class TwinLoop:
@@ -204,62 +151,13 @@ class TwinLoop:
         self._w = image.image.cast("I")
         self._hdr = image.buf[0:64].cast("Q")
         self._hb_slot = LOOP_HEARTBEAT_OFFSET // 8
-        ctl = symbol(SYM_CONTROL).offset
-        self._i_ctl_cmd = (ctl + ST_TWIN_CONTROL.member("nCommand")[1]) // 4
-        self._i_ctl_seq = (ctl + ST_TWIN_CONTROL.member("nSequence")[1]) // 4
-        prm = symbol(SYM_PARAMS).offset
-        self._i_kce = (prm + ST_TWIN_PARAMS.member("fKce")[1]) // 8
-        self._i_du = (prm + ST_TWIN_PARAMS.member("fDuMax")[1]) // 8
-        self._i_wd = (prm + ST_TWIN_PARAMS.member("fWatchdog_s")[1]) // 8
-        self._b_fb = prm + ST_TWIN_PARAMS.member("bFeedback")[1]
-        self._i_hb = _index(SYM_HEARTBEAT, 4)
-        self._i_cmd_write = _index(SYM_CMD_WRITE_INDEX, 8)
-        self._i_cmd_read = _index(SYM_CMD_READ_INDEX, 8)
-        self._i_smp_write = _index(SYM_SAMPLE_WRITE_INDEX, 8)
-        self._i_smp_read = _index(SYM_SAMPLE_READ_INDEX, 8)
-        self._cmd_d0 = _index(SYM_COMMANDS, 8)
-        self._cmd_rec = ST_TWIN_COMMAND.size // 8
-        self._cmd_cap = COMMAND_CAPACITY
-        c = ST_TWIN_COMMAND
-        self._c_cycle = _member_index(c, "nCycle", 8)
-        self._c_cmd = _member_index(c, "fAxisCmd", 8)
-        self._c_pre = _member_index(c, "fAxisPrecomp", 8)
-        self._c_tip = _member_index(c, "fTipRef", 8)
-        self._c_ori = _member_index(c, "fOriRef", 8)
-        self._c_toff = _member_index(c, "fTorqueOffset", 8)
-        self._c_flags = _member_index(c, "nFlags", 4)
-        if self._c_tip + 3 != self._c_ori:
-            raise ContractError("fTipRef and fOriRef must be adjacent")
-        self._smp_d0 = _index(SYM_SAMPLES, 8)
-        self._smp_rec = ST_TWIN_SAMPLE.size // 8
-        self._smp_cap = SAMPLE_CAPACITY
-        s = ST_TWIN_SAMPLE
-        self._s_cycle = _member_index(s, "nCycle", 8)
-        self._s_act = _member_index(s, "fAxisAct", 8)
-        self._s_vel = _member_index(s, "fAxisVel", 8)
-        self._s_cur = _member_index(s, "fMotorCurrent", 8)
-        self._s_app = _member_index(s, "fAxisApplied", 8)
-        self._s_fb = _member_index(s, "fFeedback", 8)
-        self._s_ttp = _member_index(s, "fTtpError", 8)
-        self._s_tori = _member_index(s, "fToriError", 8)
-        self._s_iter = _member_index(s, "nIterations", 4)
-        self._s_flags = _member_index(s, "nFlags", 4)
+        self._ix = ix = loop_indices()
 
         # The status struct is built in a private buffer and published under the seqlock.
         self._status = bytearray(ST_TWIN_STATUS.size)
         self._sd = memoryview(self._status).cast("d")
         self._sq = memoryview(self._status).cast("Q")
         self._sw = memoryview(self._status).cast("I")
-        t = ST_TWIN_STATUS
-        self._t_err_text = t.member("sLastError")[1]
-        self._t = {
-            m.name: _member_index(t, m.name, 8 if m.type.size == 8 else 4)
-            for m in t.members
-            if m.name != "sLastError"
-        }
-        if self._t != _STATUS_SLOTS:
-            raise ContractError("ST_TwinStatus layout changed: update TwinLoop._publish")
-        self._t_u32 = _STATUS_SLOTS["eState"]
 
         # Per-cycle float buffers (plain lists, reused).
         self._ref = [0.0] * 6
@@ -276,12 +174,12 @@ class TwinLoop:
         # State machine and counters.
         self.state = _IDLE
         self._flags = 0
-        self._ack = self._w[self._i_ctl_seq]
-        self._hb_last = self._w[self._i_hb]
+        self._ack = self._w[ix.ctl_sequence]
+        self._hb_last = self._w[ix.heartbeat]
         self._hb_time = 0
         self._watchdog_ns = self._watchdog_default_ns
-        self._read_index = self._q[self._i_cmd_read]
-        self._sample_index = self._q[self._i_smp_write]
+        self._read_index = self._q[ix.cmd_read_index]
+        self._sample_index = self._q[ix.sample_write_index]
         self._fb_on = False
         self._sampling = False
         self._pending_stop = False
@@ -358,11 +256,12 @@ class TwinLoop:
             self._compute_max_us = dt_us
 
     def _cycle(self, now_ns: int) -> None:
+        ix = self._ix
         w32 = self._w
-        seq = w32[self._i_ctl_seq]
+        seq = w32[ix.ctl_sequence]
         if seq != self._ack:
-            self._control(w32[self._i_ctl_cmd], seq, now_ns)
-        hb = w32[self._i_hb]
+            self._control(w32[ix.ctl_command], seq, now_ns)
+        hb = w32[ix.heartbeat]
         if hb != self._hb_last:
             self._hb_last = hb
             self._hb_time = now_ns
@@ -372,8 +271,8 @@ class TwinLoop:
                 self._begin_hold(_WATCHDOG)
             else:
                 r = self._read_index
-                fill = self._q[self._i_cmd_write] - r
-                if 0 < fill <= self._cmd_cap:
+                fill = self._q[ix.cmd_write_index] - r
+                if 0 < fill <= ix.command_capacity:
                     if self._consume(r):
                         return
                 elif fill == 0:
@@ -426,24 +325,25 @@ class TwinLoop:
 
     def _consume(self, r: int) -> bool:
         """Apply record ``r``; False if it is malformed (then the stop has begun)."""
+        ix = self._ix
         d = self._d
-        base = self._cmd_d0 + (r % self._cmd_cap) * self._cmd_rec
-        i = base + self._c_cmd
+        base = ix.commands + (r % ix.command_capacity) * ix.command_record
+        i = base + ix.c_axis_cmd
         total = d[i] + d[i + 1] + d[i + 2] + d[i + 3] + d[i + 4]
-        i = base + self._c_pre
+        i = base + ix.c_precomp
         a0 = d[i]
         a1 = d[i + 1]
         a2 = d[i + 2]
         a3 = d[i + 3]
         a4 = d[i + 4]
-        i = base + self._c_toff
+        i = base + ix.c_torque_offset
         t0 = d[i]
         t1 = d[i + 1]
         t2 = d[i + 2]
         t3 = d[i + 3]
         t4 = d[i + 4]
         total += t0 + t1 + t2 + t3 + t4
-        i = base + self._c_tip
+        i = base + ix.c_tip_ref
         px = d[i]
         py = d[i + 1]
         pz = d[i + 2]
@@ -457,7 +357,7 @@ class TwinLoop:
                 self._fault(LoopError.NON_FINITE_RECORD, f"record {self._job}: {bad} not finite")
                 return False
         job = self._job
-        n_cycle = self._q[base + self._c_cycle]
+        n_cycle = self._q[base + ix.c_cycle]
         if n_cycle != job:
             self._fault(
                 LoopError.CYCLE_SEQUENCE,
@@ -505,12 +405,12 @@ class TwinLoop:
         self._act = online.position
         r += 1
         self._read_index = r
-        self._q[self._i_cmd_read] = r
+        self._q[ix.cmd_read_index] = r
         self._job = job + 1
         if self.plant.fault_axis >= 0 and not self._fault_seen:
             self._drive_fault()
             return True
-        if self._w[base * 2 + self._c_flags] & _LAST:
+        if self._w[base * 2 + ix.c_flags] & _LAST:
             self.state = _DONE
             self._sampling = False
         return True
@@ -527,61 +427,63 @@ class TwinLoop:
         u1[4] = applied[4]
 
     def _write_sample(self, flags: int) -> None:
+        ix = self._ix
         d = self._d
         qv = self._q
         idx = self._sample_index
-        if idx - qv[self._i_smp_read] >= self._smp_cap:
+        if idx - qv[ix.sample_read_index] >= ix.sample_capacity:
             self.samples_lost += 1
-        base = self._smp_d0 + (idx % self._smp_cap) * self._smp_rec
-        qv[base + self._s_cycle] = self._run_cycle
+        base = ix.samples + (idx % ix.sample_capacity) * ix.sample_record
+        qv[base + ix.s_cycle] = self._run_cycle
         online = self._online
         x = online.position
-        i = base + self._s_act
+        i = base + ix.s_axis_act
         d[i] = x[0]
         d[i + 1] = x[1]
         d[i + 2] = x[2]
         d[i + 3] = x[3]
         d[i + 4] = x[4]
         x = online.velocity
-        i = base + self._s_vel
+        i = base + ix.s_axis_vel
         d[i] = x[0]
         d[i + 1] = x[1]
         d[i + 2] = x[2]
         d[i + 3] = x[3]
         d[i + 4] = x[4]
         x = online.current
-        i = base + self._s_cur
+        i = base + ix.s_motor_current
         d[i] = x[0]
         d[i + 1] = x[1]
         d[i + 2] = x[2]
         d[i + 3] = x[3]
         d[i + 4] = x[4]
         x = online.applied
-        i = base + self._s_app
+        i = base + ix.s_axis_applied
         d[i] = x[0]
         d[i + 1] = x[1]
         d[i + 2] = x[2]
         d[i + 3] = x[3]
         d[i + 4] = x[4]
         x = online.correction
-        i = base + self._s_fb
+        i = base + ix.s_feedback
         d[i] = x[0]
         d[i + 1] = x[1]
         d[i + 2] = x[2]
         d[i + 3] = x[3]
         d[i + 4] = x[4]
-        d[base + self._s_ttp] = self._ttp
-        d[base + self._s_tori] = self._tori
+        d[base + ix.s_ttp_error] = self._ttp
+        d[base + ix.s_tori_error] = self._tori
         w32 = self._w
-        w32[base * 2 + self._s_iter] = int(online.estimate[2])
-        w32[base * 2 + self._s_flags] = flags
+        w32[base * 2 + ix.s_iterations] = int(online.estimate[2])
+        w32[base * 2 + ix.s_flags] = flags
         self._flags |= flags
         idx += 1
         self._sample_index = idx
-        qv[self._i_smp_write] = idx
+        qv[ix.sample_write_index] = idx
         self._run_cycle += 1
 
     def _publish(self, now_ns: int, late_ns: int) -> None:
+        ix = self._ix
         self.cycles += 1
         if late_ns > self._cycle_ns:
             self.overruns += 1
@@ -611,11 +513,11 @@ class TwinLoop:
         sd[14] = pos[4]
         sd[15] = self._ttp
         sd[16] = self._tori
-        i = self._t_u32
+        i = ix.status_u32
         sw[i] = self.state
         sw[i + 1] = self._flags
         sw[i + 2] = self.underruns
-        fill = self._q[self._i_cmd_write] - self._read_index
+        fill = self._q[ix.cmd_write_index] - self._read_index
         self._fill = fill
         sw[i + 3] = fill if 0 <= fill <= _U32_MAX else 0
         sw[i + 4] = self._ack
@@ -669,6 +571,7 @@ class TwinLoop:
             self._set_error(LoopError.UNKNOWN_COMMAND, f"unknown nCommand {command}")
 
     def _start(self, now_ns: int) -> None:
+        ix = self._ix
         state = self.state
         if state not in (_IDLE, _DONE):
             name = TwinState(state).name
@@ -677,18 +580,18 @@ class TwinLoop:
         if self._stop.active:
             self._set_error(LoopError.COMMAND_REFUSED, "START refused: axes still stopping")
             return
-        fill = self._q[self._i_cmd_write] - self._read_index
+        fill = self._q[ix.cmd_write_index] - self._read_index
         if fill <= 0:
             self._set_error(LoopError.COMMAND_REFUSED, "START refused: command ring empty")
             return
-        if fill > self._cmd_cap:
+        if fill > ix.command_capacity:
             self._set_error(LoopError.RING_OVERFLOW, f"START refused: ring fill {fill}")
             return
         d = self._d
-        k_ce = d[self._i_kce]
-        du_max = [d[self._i_du + q] for q in range(N_AXES)]
-        watchdog_s = d[self._i_wd]
-        feedback = self.image.image[self._b_fb] != 0
+        k_ce = d[ix.params_kce]
+        du_max = [d[ix.params_du_max + q] for q in range(N_AXES)]
+        watchdog_s = d[ix.params_watchdog]
+        feedback = self.image.image[ix.params_feedback] != 0
         if not (math.isfinite(watchdog_s) and watchdog_s >= 0.0):
             self._set_error(LoopError.INVALID_PARAMS, f"fWatchdog_s {watchdog_s!r}: need >= 0")
             return
@@ -758,25 +661,28 @@ class TwinLoop:
         self._fault(LoopError.FOLLOWING_ERROR, self.plant.fault_text())
 
     def _drop_records(self) -> None:
-        w = self._q[self._i_cmd_write]
+        ix = self._ix
+        w = self._q[ix.cmd_write_index]
         self._read_index = w
-        self._q[self._i_cmd_read] = w
+        self._q[ix.cmd_read_index] = w
 
     def _set_error(self, code: LoopError, text: str) -> None:
+        ix = self._ix
         self._last_error = int(code)
         self.error_text = text
         raw = text.encode("ascii", "replace")[:ERROR_TEXT_LEN]
-        off = self._t_err_text
+        off = ix.status_error_text
         self._status[off : off + ERROR_TEXT_LEN + 1] = raw.ljust(ERROR_TEXT_LEN + 1, b"\0")
 
     def _non_finite_field(self, base: int) -> str:
+        ix = self._ix
         d = self._d
         for name, index, count in (
-            ("fAxisCmd", self._c_cmd, N_AXES),
-            ("fAxisPrecomp", self._c_pre, N_AXES),
-            ("fTipRef", self._c_tip, 3),
-            ("fOriRef", self._c_ori, 3),
-            ("fTorqueOffset", self._c_toff, N_AXES),
+            ("fAxisCmd", ix.c_axis_cmd, N_AXES),
+            ("fAxisPrecomp", ix.c_precomp, N_AXES),
+            ("fTipRef", ix.c_tip_ref, 3),
+            ("fOriRef", ix.c_ori_ref, 3),
+            ("fTorqueOffset", ix.c_torque_offset, N_AXES),
         ):
             for j in range(count):
                 if not math.isfinite(d[base + index + j]):

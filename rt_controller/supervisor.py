@@ -1,9 +1,9 @@
 """The ``rt-controller`` supervisor: one process image, two children, both or neither.
 
-It creates the shared process image, starts the 2 ms loop process
-(:mod:`rt_controller.rt_process`) and the ADS server process
-(:func:`rt_controller.ads.server.run_server`) as separate interpreters, waits until both are up
-(the loop's heartbeat advances, the ADS port accepts connections), logs one ready line, and
+It creates the shared process image, starts the 2 ms loop process (``python -m
+rt_controller.rt_process``, given the settings) and the ADS server process (``python -m
+rt_controller.ads.server``, given their ADS part) as separate interpreters, waits until both
+are up (the loop's heartbeat advances, the ADS port accepts connections), logs one ready line, and
 then watches them. If either child ends or the loop's heartbeat stalls, or the supervisor gets
 SIGTERM/SIGINT, both children get SIGTERM (SIGKILL after ``shutdown_timeout_s``) and the shared
 memory is unlinked. Children are ended only by their own PIDs.
@@ -15,9 +15,7 @@ exactly one thread.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import dataclasses
 import logging
 import os
 import signal
@@ -25,13 +23,11 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
 from types import FrameType
 
 from rt_controller.image import LOOP_HEARTBEAT_OFFSET, ProcessImage
-from rt_controller.settings import RtSettings, settings_from_json
+from rt_controller.settings import RtSettings
 from shared.errors import ContourTwinError
-from shared.logs import configure_logging
 
 log = logging.getLogger("rt_controller.supervisor")
 
@@ -68,20 +64,18 @@ class Supervisor:
     def start(self) -> None:
         """Create the image and start the children (returns at once; see :meth:`wait_ready`)."""
         self.image = ProcessImage.create()
-        payload = self.settings.model_dump_json()
-        common = ["--image", self.image.name, "--settings", payload, "--parent", str(os.getpid())]
+        image, parent = ["--image", self.image.name], ["--parent", str(os.getpid())]
         py = sys.executable
         # numpy/scipy are imported for loading only: no BLAS/OpenMP worker threads in children.
         env = dict(os.environ, **dict.fromkeys(_THREAD_ENV, "1"))
         # New sessions: a terminal's Ctrl-C reaches the supervisor only, which stops both.
-        self.loop_proc = subprocess.Popen(
-            [py, "-m", "rt_controller.rt_process", *common], env=env, start_new_session=True
-        )
+        loop = [py, "-m", "rt_controller.rt_process", "--settings", self.settings.model_dump_json()]
+        self.loop_proc = subprocess.Popen([*loop, *image, *parent], env=env, start_new_session=True)
         if self.ads_server:
+            server = [py, "-m", "rt_controller.ads.server", "--settings"]
+            server += [self.settings.ads.model_dump_json(), "--log-level", self.settings.log_level]
             self.server_proc = subprocess.Popen(
-                [py, "-m", "rt_controller.supervisor", "ads-server", *common],
-                env=env,
-                start_new_session=True,
+                [*server, *image, *parent], env=env, start_new_session=True
             )
 
     def _children(self) -> list[tuple[str, subprocess.Popen[bytes]]]:
@@ -246,33 +240,3 @@ class Supervisor:
         if code == 0 and not clean and not during_start:
             code = 1
         return code
-
-
-# ---------------------------------------------------------------------------- server child
-def server_child_main(argv: Sequence[str]) -> int:
-    """``python -m rt_controller.supervisor ads-server --image NAME --settings JSON``."""
-    parser = argparse.ArgumentParser(prog="rt_controller.supervisor ads-server")
-    parser.add_argument("--image", required=True)
-    parser.add_argument("--settings", required=True)
-    parser.add_argument("--parent", type=int, default=0)
-    args = parser.parse_args(argv)
-    settings = settings_from_json(args.settings)
-    configure_logging(settings.log_level)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if args.parent:
-        from shared.process import die_with_parent
-
-        die_with_parent(args.parent)
-    from rt_controller.ads.server import AdsServerConfig, run_server
-
-    # Every ADS server setting has the same name in RtSettings.
-    names = [f.name for f in dataclasses.fields(AdsServerConfig)]
-    config = AdsServerConfig(**{n: getattr(settings, n) for n in names})
-    run_server(config, args.image)
-    return 0
-
-
-if __name__ == "__main__":
-    if len(sys.argv) > 1 and sys.argv[1] == "ads-server":
-        sys.exit(server_child_main(sys.argv[2:]))
-    sys.exit("usage: python -m rt_controller.supervisor ads-server --image NAME --settings JSON")

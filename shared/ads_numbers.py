@@ -7,6 +7,9 @@ from __future__ import annotations
 INDEXGROUP_DATA = 0x4040
 """PLC data area (pyads ``INDEXGROUP_DATA``); index offset = byte offset. Every contract
 symbol lives here."""
+ADSIGRP_SYM_INFOBYNAMEEX = 0xF009
+"""Symbol info by name (pyads ``ADSIGRP_SYM_INFOBYNAMEEX``): an ``AdsSymbolEntry`` for a name;
+the twin resolves every contract symbol with it at connect."""
 ADSIGRP_SUMUP_READ = 0xF080
 ADSIGRP_SUMUP_WRITE = 0xF081
 ADSIGRP_SUMUP_READWRITE = 0xF082

@@ -1,6 +1,7 @@
 """AMS/TCP and AMS headers, NetIds and whole frames: the one home of the frame layouts.
 
-The 6-byte AMS/TCP prefix (command u16, length u32) and the 32-byte AMS header (target NetId,
+The 6-byte AMS/TCP prefix (command u16, length u32), the router control frames the server
+answers (0x1000 port connect, 0x1002 get local NetId) and the 32-byte AMS header (target NetId,
 target port, source NetId, source port, command id, state flags, data length, error code,
 invoke id), as dataclasses for clarity and as raw-field functions for the server's fast paths
 (:func:`unpack_ams_header`, :func:`encode_frame_head`, the ``encode_*_reply_frame`` family),
@@ -26,18 +27,22 @@ __all__ = [
     "decode_ams_header",
     "decode_ams_packet",
     "decode_ams_tcp_header",
+    "decode_port_connect_request",
     "encode_ams_frame",
     "encode_ams_header",
     "encode_ams_tcp_frame",
     "encode_ams_tcp_header",
     "encode_data_reply_frame",
     "encode_frame_head",
+    "encode_local_net_id_reply",
+    "encode_port_connect_reply",
     "encode_reply_frame",
     "encode_response_frame",
     "encode_response_frame_with_data",
     "encode_result_reply_frame",
     "encode_state_reply_frame",
     "unpack_ams_header",
+    "unpack_ams_tcp_header",
 ]
 
 AMS_TCP_HEADER_SIZE = 6
@@ -46,6 +51,8 @@ AMS_FRAME_HEAD_SIZE = AMS_TCP_HEADER_SIZE + AMS_HEADER_SIZE
 
 _U32_U32 = struct.Struct("<II")
 _AMS_TCP_HEADER = struct.Struct("<HI")
+_U16 = struct.Struct("<H")
+_PORT_CONNECT_REPLY = struct.Struct("<HI6sH")  # AMS/TCP prefix, NetId, port
 _AMS_HEADER = struct.Struct("<6sH6sHHHIII")
 _FRAME_HEAD = struct.Struct("<HI6sH6sHHHIII")
 # Whole reply frames of the fast paths: frame head, then result (+ length, or + states).
@@ -189,6 +196,29 @@ def encode_ams_tcp_frame(command: int, payload: ReadableBuffer) -> bytes:
     For router control replies, e.g. ``AmsTcpCommand.PORT_CONNECT`` with NetId[6] + port u16.
     """
     return _AMS_TCP_HEADER.pack(command, len(payload)) + payload
+
+
+def unpack_ams_tcp_header(buf: ReadableBuffer, offset: int = 0) -> tuple[int, int]:
+    """``(command, length)`` of the AMS/TCP prefix at ``offset`` (at least 6 bytes there): the
+    framer's and the protocol's raw-field path."""
+    command, length = _AMS_TCP_HEADER.unpack_from(buf, offset)
+    return command, length
+
+
+def decode_port_connect_request(payload: ReadableBuffer) -> int:
+    """The AMS port a 0x1000 port-connect frame asks for (u16; 0, or a payload shorter than 2
+    bytes: any free port)."""
+    return int(_U16.unpack_from(payload)[0]) if len(payload) >= 2 else 0
+
+
+def encode_port_connect_reply(net_id: bytes, port: int) -> bytes:
+    """The whole 0x1000 port-connect reply frame: the client's NetId (6 bytes) and AMS port."""
+    return _PORT_CONNECT_REPLY.pack(AmsTcpCommand.PORT_CONNECT, 8, net_id, port)
+
+
+def encode_local_net_id_reply(net_id: bytes) -> bytes:
+    """The whole 0x1002 get-local-NetId reply frame: the router's (server's) NetId."""
+    return _AMS_TCP_HEADER.pack(AmsTcpCommand.GET_LOCAL_NETID, len(net_id)) + net_id
 
 
 def decode_ams_header(buf: ReadableBuffer, offset: int = 0) -> AmsHeader:

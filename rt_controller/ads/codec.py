@@ -3,10 +3,12 @@
 Bytes in, frozen dataclasses out, and back; no I/O. Decoders raise only
 :class:`~shared.errors.ProtocolError`; encoders write little-endian through module-level
 :class:`struct.Struct` objects. This module gathers the codec's one-job modules under one name:
-:mod:`~rt_controller.ads.ams` (AMS/TCP and AMS headers, NetIds, whole frames, the reply frames
-of the server's fast paths), :mod:`~rt_controller.ads.payloads` (command requests and
-responses, device notifications), :mod:`~rt_controller.ads.sums` (sum commands),
-:mod:`~rt_controller.ads.entries` (symbol and data-type entries, uploads) and
+:mod:`~rt_controller.ads.ams` (AMS/TCP and AMS headers, NetIds, whole frames, router control
+replies, the reply frames of the server's fast paths), :mod:`~rt_controller.ads.payloads`
+(command requests and responses, device notifications, the 0xF100 device data and the
+system service's extended state), :mod:`~rt_controller.ads.sums` (sum commands, the replies
+built entry by entry), :mod:`~rt_controller.ads.entries` (symbol and data-type entries,
+uploads, upload infos, symbol handles) and
 :mod:`~rt_controller.ads.primitives` (buffer type, size checks, PLC strings). Each byte layout
 lives in exactly one of them.
 
@@ -38,35 +40,49 @@ from rt_controller.ads.ams import (
     decode_ams_header,
     decode_ams_packet,
     decode_ams_tcp_header,
+    decode_port_connect_request,
     encode_ams_frame,
     encode_ams_header,
     encode_ams_tcp_frame,
     encode_ams_tcp_header,
     encode_data_reply_frame,
     encode_frame_head,
+    encode_local_net_id_reply,
+    encode_port_connect_reply,
     encode_reply_frame,
     encode_response_frame,
     encode_response_frame_with_data,
     encode_result_reply_frame,
     encode_state_reply_frame,
     unpack_ams_header,
+    unpack_ams_tcp_header,
 )
 from rt_controller.ads.entries import (
+    HANDLE_SIZE,
+    UPLOAD_INFO2_SIZES,
+    UPLOAD_INFO_SIZE,
     AdsDataTypeEntry,
     AdsEnumInfo,
     AdsSymbolEntry,
     ArrayInfo,
     decode_data_type_entry,
     decode_data_type_upload,
+    decode_handle,
     decode_symbol_entry,
     decode_symbol_upload,
     encode_data_type_entry,
     encode_data_type_upload,
+    encode_handle_reply,
+    encode_handle_tail,
     encode_symbol_entry,
     encode_symbol_upload,
+    encode_upload_info,
+    encode_upload_info2,
 )
 from rt_controller.ads.payloads import (
+    DEVICE_DATA_SIZE,
     FILETIME_UNIX_EPOCH,
+    SYSTEM_STATE_EX_SIZE,
     AddDeviceNotificationRequest,
     AdsRequest,
     DeleteDeviceNotificationRequest,
@@ -91,6 +107,7 @@ from rt_controller.ads.payloads import (
     decode_write_request,
     encode_add_device_notification_response,
     encode_delete_device_notification_response,
+    encode_device_data,
     encode_device_notification,
     encode_device_notification_frame,
     encode_error_response,
@@ -98,6 +115,7 @@ from rt_controller.ads.payloads import (
     encode_read_response,
     encode_read_state_response,
     encode_read_write_response,
+    encode_system_state_ex,
     encode_write_control_response,
     encode_write_response,
     filetime_from_unix_ns,
@@ -112,6 +130,7 @@ from rt_controller.ads.primitives import (
 from rt_controller.ads.sums import (
     SumReadItem,
     SumReadWriteItem,
+    SumReadWriteReply,
     SumWriteItem,
     decode_sum_read_request,
     decode_sum_read_write_request,
@@ -119,13 +138,19 @@ from rt_controller.ads.sums import (
     encode_sum_read_response,
     encode_sum_read_write_response,
     encode_sum_write_response,
+    sum_read_response_size,
 )
 
 __all__ = [
     "AMS_FRAME_HEAD_SIZE",
     "AMS_HEADER_SIZE",
     "AMS_TCP_HEADER_SIZE",
+    "DEVICE_DATA_SIZE",
     "FILETIME_UNIX_EPOCH",
+    "HANDLE_SIZE",
+    "SYSTEM_STATE_EX_SIZE",
+    "UPLOAD_INFO2_SIZES",
+    "UPLOAD_INFO_SIZE",
     "AddDeviceNotificationRequest",
     "AdsDataTypeEntry",
     "AdsEnumInfo",
@@ -146,6 +171,7 @@ __all__ = [
     "ReadableBuffer",
     "SumReadItem",
     "SumReadWriteItem",
+    "SumReadWriteReply",
     "SumWriteItem",
     "WriteControlRequest",
     "WriteRequest",
@@ -157,7 +183,9 @@ __all__ = [
     "decode_data_type_upload",
     "decode_delete_device_notification_request",
     "decode_device_notification",
+    "decode_handle",
     "decode_plc_string",
+    "decode_port_connect_request",
     "decode_read_device_info_request",
     "decode_read_request",
     "decode_read_state_request",
@@ -178,10 +206,15 @@ __all__ = [
     "encode_data_type_entry",
     "encode_data_type_upload",
     "encode_delete_device_notification_response",
+    "encode_device_data",
     "encode_device_notification",
     "encode_device_notification_frame",
     "encode_error_response",
+    "encode_handle_reply",
+    "encode_handle_tail",
+    "encode_local_net_id_reply",
     "encode_plc_string",
+    "encode_port_connect_reply",
     "encode_read_device_info_response",
     "encode_read_response",
     "encode_read_state_response",
@@ -193,9 +226,13 @@ __all__ = [
     "encode_sum_write_response",
     "encode_symbol_entry",
     "encode_symbol_upload",
+    "encode_system_state_ex",
+    "encode_upload_info",
+    "encode_upload_info2",
     "encode_write_control_response",
     "encode_write_response",
     "filetime_from_unix_ns",
+    "sum_read_response_size",
     "unix_ns_from_filetime",
 ]
 # The server's raw-field fast paths (no header objects), from the same modules.
@@ -206,6 +243,7 @@ __all__ += [
     "encode_result_reply_frame",
     "encode_state_reply_frame",
     "unpack_ams_header",
+    "unpack_ams_tcp_header",
     "unpack_index_head",
     "unpack_read_write_head",
 ]

@@ -22,9 +22,7 @@ budget has room for it, else it answers 0x707 (device not ready: retry).
 
 from __future__ import annotations
 
-import functools
 import logging
-import struct
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -32,8 +30,10 @@ from typing import TypeAlias
 
 from rt_controller.ads.codec import (
     AMS_HEADER_SIZE,
+    DEVICE_DATA_SIZE,
     AmsHeader,
     ReadableBuffer,
+    SumReadWriteReply,
     decode_add_device_notification_request,
     decode_ams_header,
     decode_delete_device_notification_request,
@@ -47,6 +47,7 @@ from rt_controller.ads.codec import (
     encode_add_device_notification_response,
     encode_data_reply_frame,
     encode_delete_device_notification_response,
+    encode_device_data,
     encode_error_response,
     encode_read_device_info_response,
     encode_read_state_response,
@@ -55,8 +56,12 @@ from rt_controller.ads.codec import (
     encode_response_frame_with_data,
     encode_result_reply_frame,
     encode_state_reply_frame,
+    encode_sum_read_response,
+    encode_sum_write_response,
+    encode_system_state_ex,
     encode_write_control_response,
     encode_write_response,
+    sum_read_response_size,
     unpack_ams_header,
     unpack_index_head,
     unpack_read_write_head,
@@ -121,9 +126,6 @@ _NOT_READY = int(_E.NOT_READY)
 _UNKNOWN_COMMAND = int(_E.UNKNOWN_COMMAND_ID)
 _BAD_AMS_LENGTH = int(_E.INVALID_AMS_LENGTH)
 
-_U32 = struct.Struct("<I")
-_U32_U32 = struct.Struct("<II")
-_U64 = struct.Struct("<Q")
 _READ = int(AdsCommand.READ)
 _WRITE = int(AdsCommand.WRITE)
 _READ_WRITE = int(AdsCommand.READ_WRITE)
@@ -131,9 +133,6 @@ _READ_STATE = int(AdsCommand.READ_STATE)
 _READ_DEVICE_INFO = int(AdsCommand.READ_DEVICE_INFO)
 # Reads of plain PLC memory up to this size are answered straight from the image.
 _FAST_READ_BYTES = 1024
-_DEVICE_DATA = struct.Struct("<HH")
-# adsState, deviceState, restartIndex, version, revision, build, platform, osType, flags, spare
-_SYSTEM_STATE_EX = struct.Struct("<HHHBBHBBHH")
 _EMPTY = b""
 _Handler: TypeAlias = Callable[["ConnectionState", AmsHeader, ReadableBuffer], bytes | bytearray]
 _SUM_GROUPS = (ADSIGRP_SUMUP_READ, ADSIGRP_SUMUP_WRITE, ADSIGRP_SUMUP_READWRITE)
@@ -252,9 +251,7 @@ class Dispatcher:
         self._mem = memory.image.image
         self._image_size = memory.table.image_size
         self._status_start, self._status_end = memory.status_range
-        self._stamp_heartbeat = functools.partial(
-            _U64.pack_into, memory.image.buf, SERVER_HEARTBEAT_OFFSET
-        )
+        self._stamp_heartbeat = memory.image.u64_setter(SERVER_HEARTBEAT_OFFSET)
         self.ads_state = int(AdsState.RUN)
         self.device_state = 0
         self.log = RateLimitedLog(log)
@@ -516,8 +513,8 @@ class Dispatcher:
             version = bytes((SYMBOL_VERSION,)).ljust(length, b"\x00")
             source = version.__bytes__
         elif group == ADSIGRP_DEVICE_DATA:
-            if offset + length > _DEVICE_DATA.size:
-                code = _BAD_SIZE if offset < _DEVICE_DATA.size else _BAD_OFFSET
+            if offset + length > DEVICE_DATA_SIZE:
+                code = _BAD_SIZE if offset < DEVICE_DATA_SIZE else _BAD_OFFSET
             else:
                 source = self._device_data_source(offset, length)
         else:
@@ -543,7 +540,7 @@ class Dispatcher:
 
     def _device_data_source(self, offset: int, length: int) -> Callable[[], bytes]:
         def device_data() -> bytes:
-            return _DEVICE_DATA.pack(self.ads_state, self.device_state)[offset : offset + length]
+            return encode_device_data(self.ads_state, self.device_state)[offset : offset + length]
 
         return device_data
 
@@ -579,13 +576,12 @@ class Dispatcher:
         self, conn: ConnectionState, group: int, offset: int, length: int
     ) -> tuple[int, ReadableBuffer]:
         if group == ADSIGRP_DEVICE_DATA:
-            if offset >= _DEVICE_DATA.size:
+            if offset >= DEVICE_DATA_SIZE:
                 return _BAD_OFFSET, _EMPTY
-            if offset + length > _DEVICE_DATA.size:
+            if offset + length > DEVICE_DATA_SIZE:
                 return _BAD_SIZE, _EMPTY
-            return _OK, _DEVICE_DATA.pack(self.ads_state, self.device_state)[
-                offset : offset + length
-            ]
+            data = encode_device_data(self.ads_state, self.device_state)
+            return _OK, data[offset : offset + length]
         if group in _SUM_GROUPS:
             return _UNSUPPORTED, _EMPTY  # sum commands are ReadWrite requests
         return self.memory.read(conn.handles, group, offset, length)
@@ -628,24 +624,23 @@ class Dispatcher:
         self, conn: ConnectionState, count: int, read_length: int, data: ReadableBuffer
     ) -> tuple[int, ReadableBuffer]:
         items = decode_sum_read_request(count, data, max_items=self.max_sum_commands)
-        total = 4 * count + sum(item.length for item in items)
+        total = sum_read_response_size(items)
         if read_length < total:
             return _BAD_SIZE, _EMPTY
         bound = self._reply_code(total)  # before the reply is allocated
         if bound:
             return bound, _EMPTY
-        out = bytearray(total)
-        pos = 4 * count
-        for i, (group, offset, length) in enumerate(items):
-            code, value = self._read_group(conn, group, offset, length)
-            if code == _OK and len(value) > length:
-                code = _BAD_SIZE
-            if code == _OK:
-                out[pos : pos + len(value)] = value  # short values stay zero-padded
-            else:
-                _U32.pack_into(out, 4 * i, code)
-            pos += length
-        return _OK, out
+        # The entries run one by one as the codec fills the reply it has allocated.
+        entries = (self._sum_read_entry(conn, *item) for item in items)
+        return _OK, encode_sum_read_response(items, entries)
+
+    def _sum_read_entry(
+        self, conn: ConnectionState, group: int, offset: int, length: int
+    ) -> tuple[int, ReadableBuffer]:
+        code, value = self._read_group(conn, group, offset, length)
+        if code == _OK and len(value) > length:
+            return _BAD_SIZE, _EMPTY
+        return code, value
 
     def _sum_write(
         self, conn: ConnectionState, count: int, read_length: int, data: ReadableBuffer
@@ -653,40 +648,24 @@ class Dispatcher:
         items = decode_sum_write_request(count, data, max_items=self.max_sum_commands)
         if read_length < 4 * count:
             return _BAD_SIZE, _EMPTY
-        out = bytearray(4 * count)
-        for i, (group, offset, value) in enumerate(items):
-            code = self._write_group(conn, group, offset, value)
-            if code:
-                _U32.pack_into(out, 4 * i, code)
-        return _OK, out
+        results = (self._write_group(conn, group, offset, value) for group, offset, value in items)
+        return _OK, encode_sum_write_response(results)
 
     def _sum_read_write(
         self, conn: ConnectionState, count: int, read_length: int, data: ReadableBuffer
     ) -> tuple[int, ReadableBuffer]:
         items = decode_sum_read_write_request(count, data, max_items=self.max_sum_commands)
-        heads = bytearray(8 * count)
-        blocks: list[ReadableBuffer] = []
-        size = 8 * count
-        limit = min(read_length, self.max_reply_bytes)
-        if size > limit:
-            return _BAD_SIZE, _EMPTY
-        for i, (group, offset, rlen, value) in enumerate(items):
+        # ProtocolError (answered 0x705) once the reply cannot be sent: no more entries run.
+        reply = SumReadWriteReply(count, min(read_length, self.max_reply_bytes))
+        for group, offset, rlen, value in items:
             code, result = self._read_write_group(conn, group, offset, rlen, value)
             if code == _OK and len(result) > rlen:
-                code, result = _BAD_SIZE, _EMPTY
-            if code:
-                result = _EMPTY
-            _U32_U32.pack_into(heads, 8 * i, code, len(result))
-            if result:
-                blocks.append(result)
-                size += len(result)
-                if size > limit:  # the reply cannot be sent: stop executing entries
-                    return _BAD_SIZE, _EMPTY
-        bound = self._reply_code(size)  # before the blocks are joined
+                code = _BAD_SIZE
+            reply.add(code, result)
+        bound = self._reply_code(reply.size)  # before the blocks are joined
         if bound:
             return bound, _EMPTY
-        blocks.insert(0, heads)
-        return _OK, b"".join(blocks)
+        return _OK, reply.encode()
 
     # ------------------------------------------------------------------ system service
     def _system_device_info(
@@ -714,6 +693,5 @@ class Dispatcher:
             return encode_response_frame_with_data(header, _BAD_GROUP, _EMPTY)
         if request.index_offset != 0:
             return encode_response_frame_with_data(header, _BAD_OFFSET, _EMPTY)
-        major, minor, build = DEVICE_VERSION
-        state = _SYSTEM_STATE_EX.pack(AdsState.RUN, 0, 0, major, minor, build, 0, 0, 0, 0)
+        state = encode_system_state_ex(AdsState.RUN, 0, DEVICE_VERSION)
         return encode_response_frame_with_data(header, _OK, state[: request.length])

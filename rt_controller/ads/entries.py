@@ -1,5 +1,6 @@
 """ADS symbol and data-type entries (the 0xF009 reply, 0xF00B upload elements, 0xF00E/0xF011
-elements) and the uploads made of them: dataclasses, encoders and decoders. Pure: no I/O."""
+elements) and the uploads made of them, the upload infos (0xF00C, 0xF00F) and the symbol handle
+replies (0xF003, 0xF006): dataclasses, encoders and decoders. Pure: no I/O."""
 
 from __future__ import annotations
 
@@ -22,18 +23,26 @@ from rt_controller.ads.primitives import PLC_ENCODING, ReadableBuffer, encode_te
 from shared.errors import ProtocolError
 
 __all__ = [
+    "HANDLE_SIZE",
+    "UPLOAD_INFO2_SIZES",
+    "UPLOAD_INFO_SIZE",
     "AdsDataTypeEntry",
     "AdsEnumInfo",
     "AdsSymbolEntry",
     "ArrayInfo",
     "decode_data_type_entry",
     "decode_data_type_upload",
+    "decode_handle",
     "decode_symbol_entry",
     "decode_symbol_upload",
     "encode_data_type_entry",
     "encode_data_type_upload",
+    "encode_handle_reply",
+    "encode_handle_tail",
     "encode_symbol_entry",
     "encode_symbol_upload",
+    "encode_upload_info",
+    "encode_upload_info2",
 ]
 
 # Data-type entries nest (struct in struct); a bound keeps hostile input from recursing deeply.
@@ -44,6 +53,16 @@ _U32 = struct.Struct("<I")
 _SYMBOL_HEAD = struct.Struct("<IIIIIHHHHH")
 _DATA_TYPE_HEAD = struct.Struct("<IIIIIIIIHHHHH")
 _ARRAY_INFO = struct.Struct("<iI")
+_HANDLE_EXT_TAIL = struct.Struct("<IIH")  # size, typeDecoration, typeNameLen (after the handle)
+_UPLOAD_INFO = struct.Struct("<II")
+_UPLOAD_INFO2 = struct.Struct("<16I")
+
+#: Bytes of a symbol handle (0xF003 reply, 0xF006 write data, 0xF005 index offset).
+HANDLE_SIZE = _U32.size
+#: Bytes of the 0xF00C upload info: symbol count u32, symbol upload length u32.
+UPLOAD_INFO_SIZE = _UPLOAD_INFO.size
+#: The lengths of the 0xF00F upload info clients read (TwinCAT answers the largest that fits).
+UPLOAD_INFO2_SIZES = (64, 24, 8)
 
 # Trailing sections an entry's flags announce but this codec does not write: a client that saw
 # the flag would read bytes that are not there.
@@ -458,3 +477,56 @@ def decode_data_type_upload(buf: ReadableBuffer) -> tuple[AdsDataTypeEntry, ...]
         entry, pos = decode_data_type_entry(buf, pos)
         entries.append(entry)
     return tuple(entries)
+
+
+# ============================================================================================
+# Upload infos (0xF00C, 0xF00F) and symbol handles (0xF003, 0xF006)
+# ============================================================================================
+
+
+def encode_upload_info(symbol_count: int, symbol_bytes: int) -> bytes:
+    """0xF00C reply: symbol count u32, length of the 0xF00B symbol upload u32."""
+    return _UPLOAD_INFO.pack(symbol_count, symbol_bytes)
+
+
+def encode_upload_info2(
+    symbol_count: int,
+    symbol_bytes: int,
+    data_type_count: int,
+    data_type_bytes: int,
+    encoding: int,
+    read_length: int = 64,
+) -> bytes:
+    """0xF00F reply: the largest of 64, 24 or 8 bytes that fits ``read_length`` (at least 8).
+
+    u32 fields: symbol count, symbol upload length, data-type count, data-type upload length,
+    max / used / invalid dynamic symbols (0), code page (``encoding``), flags (0), 7 reserved.
+    """
+    full = _UPLOAD_INFO2.pack(
+        symbol_count, symbol_bytes, data_type_count, data_type_bytes, 0, 0, 0, encoding, 0,
+        *([0] * 7),
+    )  # fmt: skip
+    size = next((n for n in UPLOAD_INFO2_SIZES if read_length >= n), None)
+    if size is None:
+        raise ProtocolError(f"upload info: read length {read_length} is below 8 bytes")
+    return full[:size]
+
+
+def encode_handle_tail(size: int, type_name: str) -> bytes:
+    """What follows the handle in an extended 0xF003 reply (ads-client): symbol size u32,
+    typeDecoration u32 (0), typeNameLen u16, typeName + NUL (Windows-1252)."""
+    raw = encode_text("type name", type_name)
+    return _HANDLE_EXT_TAIL.pack(size, 0, len(raw)) + raw + b"\x00"
+
+
+def encode_handle_reply(handle: int, tail: bytes = b"") -> bytes:
+    """0xF003 reply: handle u32, then ``tail`` (:func:`encode_handle_tail`) when the client
+    asked for the extended form (pyads reads 4 bytes; ads-client more)."""
+    return _U32.pack(handle) + tail
+
+
+def decode_handle(data: ReadableBuffer) -> int:
+    """The u32 handle of a 0xF006 release request (exactly ``HANDLE_SIZE`` bytes)."""
+    if len(data) != HANDLE_SIZE:
+        raise ProtocolError(f"symbol handle: payload is {len(data)} bytes, expected 4 (handle)")
+    return int(_U32.unpack(data)[0])

@@ -5,11 +5,15 @@ Pure and I/O-free: the asyncio protocol feeds whatever ``data_received`` got and
 
 from __future__ import annotations
 
-import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-from rt_controller.ads.codec import AMS_HEADER_SIZE, AMS_TCP_HEADER_SIZE, ReadableBuffer
+from rt_controller.ads.codec import (
+    AMS_HEADER_SIZE,
+    AMS_TCP_HEADER_SIZE,
+    ReadableBuffer,
+    unpack_ams_tcp_header,
+)
 from rt_controller.ads.constants import AmsTcpCommand
 from shared.errors import ConfigError, ProtocolError
 
@@ -18,8 +22,6 @@ __all__ = ["DEFAULT_MAX_FRAME_SIZE", "AmsTcpFrame", "AmsTcpFramer", "split_frame
 #: Default for ``max_frame_size``: 1 MiB of AMS header + ADS data, far above a 500-entry sum
 #: request of typical PLC values yet small enough to bound a connection's buffer.
 DEFAULT_MAX_FRAME_SIZE = 1 << 20
-
-_AMS_TCP_HEADER = struct.Struct("<HI")
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,7 +72,7 @@ def split_frame(
     available = len(buffer) - offset
     if available < AMS_TCP_HEADER_SIZE:
         return 0, None
-    command, length = _AMS_TCP_HEADER.unpack_from(buffer, offset)
+    command, length = unpack_ams_tcp_header(buffer, offset)
     if length > max_frame_size:
         raise ProtocolError(
             f"AMS/TCP length {length} exceeds the maximum frame size {max_frame_size}"
@@ -138,7 +140,7 @@ class AmsTcpFramer:
         has been received."""
         if len(self._buffer) - self._pos < AMS_TCP_HEADER_SIZE:
             return 0
-        return AMS_TCP_HEADER_SIZE + int(_AMS_TCP_HEADER.unpack_from(self._buffer, self._pos)[1])
+        return AMS_TCP_HEADER_SIZE + unpack_ams_tcp_header(self._buffer, self._pos)[1]
 
     def feed(self, data: ReadableBuffer) -> None:
         """Append bytes received from the socket."""

@@ -18,7 +18,9 @@ from rt_controller.ads.primitives import ReadableBuffer, encode_text, expect_min
 from shared.errors import ProtocolError
 
 __all__ = [
+    "DEVICE_DATA_SIZE",
     "FILETIME_UNIX_EPOCH",
+    "SYSTEM_STATE_EX_SIZE",
     "AddDeviceNotificationRequest",
     "AdsRequest",
     "DeleteDeviceNotificationRequest",
@@ -43,6 +45,7 @@ __all__ = [
     "decode_write_request",
     "encode_add_device_notification_response",
     "encode_delete_device_notification_response",
+    "encode_device_data",
     "encode_device_notification",
     "encode_device_notification_frame",
     "encode_error_response",
@@ -50,6 +53,7 @@ __all__ = [
     "encode_read_response",
     "encode_read_state_response",
     "encode_read_write_response",
+    "encode_system_state_ex",
     "encode_write_control_response",
     "encode_write_response",
     "filetime_from_unix_ns",
@@ -73,6 +77,14 @@ _U32_U32 = struct.Struct("<II")
 _READ_STATE_REPLY = struct.Struct("<IHH")
 _DEVICE_INFO_REPLY = struct.Struct("<IBBH16s")
 _STAMP_HEAD = struct.Struct("<QI")
+_DEVICE_DATA = struct.Struct("<HH")
+# adsState, deviceState, restartIndex, version, revision, build, platform, osType, flags, spare
+_SYSTEM_STATE_EX = struct.Struct("<HHHBBHBBHH")
+
+#: Bytes of index group 0xF100 (device data): adsState u16 at 0, deviceState u16 at 2.
+DEVICE_DATA_SIZE = _DEVICE_DATA.size
+#: Bytes of the extended system state (port 10000, index group 0xF0, offset 0).
+SYSTEM_STATE_EX_SIZE = _SYSTEM_STATE_EX.size
 
 # Shared immutable replies: the common "OK" answers allocate nothing.
 _RESULT_OK = _U32.pack(0)
@@ -394,6 +406,32 @@ def encode_read_write_response(result: int, data: ReadableBuffer = b"") -> bytes
     if not data and result == 0:
         return _READ_OK_EMPTY
     return _U32_U32.pack(result, len(data)) + data
+
+
+def encode_device_data(ads_state: int, device_state: int) -> bytes:
+    """Index group 0xF100 (device data, what ``ADSIOFFS_DEVDATA_*`` index): adsState u16,
+    deviceState u16; a Read of it answers a slice of these ``DEVICE_DATA_SIZE`` bytes."""
+    return _DEVICE_DATA.pack(ads_state, device_state)
+
+
+def encode_system_state_ex(
+    ads_state: int,
+    device_state: int,
+    version: tuple[int, int, int],
+    *,
+    restart_index: int = 0,
+    platform: int = 0,
+    os_type: int = 0,
+    flags: int = 0,
+) -> bytes:
+    """The extended TwinCAT system state (port 10000, Read of index group 0xF0, offset 0, what
+    ads-client's ``readTcSystemExtendedState`` asks): adsState u16, deviceState u16,
+    restartIndex u16, version u8, revision u8, build u16, platform u8, osType u8, flags u16,
+    reserved u16 (``SYSTEM_STATE_EX_SIZE`` bytes)."""
+    major, minor, build = version
+    return _SYSTEM_STATE_EX.pack(
+        ads_state, device_state, restart_index, major, minor, build, platform, os_type, flags, 0
+    )
 
 
 def encode_error_response(command_id: int, result: int) -> bytes:

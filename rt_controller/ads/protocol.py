@@ -25,12 +25,19 @@ import contextlib
 import ipaddress
 import logging
 import socket
-import struct
 import time
 from typing import Protocol, cast
 
 from rt_controller.ads.admission import normalise_host
-from rt_controller.ads.codec import AMS_HEADER_SIZE, AmsNetId, encode_ams_tcp_frame
+from rt_controller.ads.codec import (
+    AMS_FRAME_HEAD_SIZE,
+    AMS_TCP_HEADER_SIZE,
+    AmsNetId,
+    decode_port_connect_request,
+    encode_local_net_id_reply,
+    encode_port_connect_reply,
+    unpack_ams_tcp_header,
+)
 from rt_controller.ads.constants import AmsTcpCommand
 from rt_controller.ads.dispatch import ConnectionState, Dispatcher, RateLimitedLog
 from rt_controller.ads.framer import AmsTcpFramer
@@ -56,10 +63,6 @@ FIRST_ROUTER_PORT = 32768
 FLUSH_BYTES = 1 << 16
 #: How often a connection waiting for buffer budget for a large frame asks again, s.
 INPUT_RETRY_S = 0.02
-_PORT_REPLY = struct.Struct("<6sH")
-_AMS_TCP = struct.Struct("<HI")
-_MIN_AMS_FRAME = 6 + AMS_HEADER_SIZE
-_U16 = struct.Struct("<H")
 
 
 class ConnectionHooks(Protocol):
@@ -227,13 +230,17 @@ class AdsProtocol(asyncio.BufferedProtocol):
     ) -> None:
         framer = self._framer
         handle_packet = self._dispatcher.handle_packet
-        if not framer.buffered and not self._held and len(data) >= _MIN_AMS_FRAME:
+        if not framer.buffered and not self._held and len(data) >= AMS_FRAME_HEAD_SIZE:
             # Common case: the read is exactly one AMS packet. Answer it straight from the
             # receive buffer (nothing the dispatcher returns refers to it); anything else,
             # including every malformed stream, goes through the framer.
-            command, length = _AMS_TCP.unpack_from(data)
-            if command == 0 and length == len(data) - 6 and length <= framer.max_frame_size:
-                reply = handle_packet(conn, data[6:])
+            command, length = unpack_ams_tcp_header(data)
+            if (
+                command == 0
+                and length == len(data) - AMS_TCP_HEADER_SIZE
+                and length <= framer.max_frame_size
+            ):
+                reply = handle_packet(conn, data[AMS_TCP_HEADER_SIZE:])
                 if reply is not None:
                     transport.write(reply)
                 return
@@ -335,18 +342,11 @@ class AdsProtocol(asyncio.BufferedProtocol):
     def _router_frame(self, command: int, payload: bytes, replies: list[bytes | bytearray]) -> bool:
         """Answer an AMS/TCP router frame; False once the connection is to be closed."""
         if command == AmsTcpCommand.PORT_CONNECT:
-            requested = _U16.unpack_from(payload)[0] if len(payload) >= 2 else 0
-            port = self._hooks.router_port(requested)
-            replies.append(
-                encode_ams_tcp_frame(
-                    AmsTcpCommand.PORT_CONNECT, _PORT_REPLY.pack(self._client_net_id(), port)
-                )
-            )
+            port = self._hooks.router_port(decode_port_connect_request(payload))
+            replies.append(encode_port_connect_reply(self._client_net_id(), port))
             return True
         if command == AmsTcpCommand.GET_LOCAL_NETID:
-            replies.append(
-                encode_ams_tcp_frame(AmsTcpCommand.GET_LOCAL_NETID, self._hooks.net_id.raw)
-            )
+            replies.append(encode_local_net_id_reply(self._hooks.net_id.raw))
             return True
         if command == AmsTcpCommand.PORT_CLOSE:
             transport = self._transport

@@ -1,13 +1,17 @@
-"""The rt_controller's ADS server process: settings, admission, the listening socket.
+"""The rt_controller's ADS server process: admission, the listening socket, its entry point.
 
-``run_server(config, image_name)`` attaches the process image by name and serves until
-SIGTERM/SIGINT; ``serve(config, image)`` is the coroutine underneath. When it listens it logs
-one line ``ads server listening on HOST:PORT net id X``. Every client request stamps the
-image's server heartbeat (``SERVER_HEARTBEAT_OFFSET``, ``time.monotonic_ns()``).
+``python -m rt_controller.ads.server --image NAME`` attaches the process image by name and
+serves until SIGTERM/SIGINT; the supervisor starts it so, with ``--settings`` (the JSON of
+:class:`~rt_controller.settings.AdsServerSettings`, the ADS part of the controller's settings)
+and ``--parent``. ``--create-image`` instead creates (and at exit removes) an image of its own,
+for tests and benchmarks, configured by the defaults and the options. ``serve(config, image)``
+is the coroutine underneath. When it listens it logs one line ``ads server listening on
+HOST:PORT net id X``. Every client request stamps the image's server heartbeat
+(``SERVER_HEARTBEAT_OFFSET``, ``time.monotonic_ns()``).
 
 Admission (:mod:`rt_controller.ads.admission`): with no ``allowed_hosts`` only loopback peers
 are accepted, unless ``allow_any_host``; a server bound beyond loopback needs one of the two
-(else :class:`ConfigError`), and the opt-out is logged as a warning at start. Beyond
+(else the settings do not validate), and the opt-out is logged as a warning at start. Beyond
 ``max_connections_per_host`` or ``max_connections`` a new connection replaces an idle one (or
 one from a host holding more) or is closed; a connection idle for ``idle_timeout_s`` is closed
 (all logged, rate-limited). A request whose source NetId is outside ``allowed_net_ids`` is
@@ -15,12 +19,9 @@ answered with AMS error 0x6 (target port not found) and the connection stays ope
 would cut every other AMS port multiplexed on it).
 
 Memory: every resource a peer can make the server spend has a bound in
-:class:`AdsServerConfig`; what the connections buffer together (write buffers and large
-frames being received) is bounded by ``max_buffered_bytes`` (docs/robustness-ads.md).
-
-For tests and benchmarks, ``python -m rt_controller.ads.server --create-image [--bind
-127.0.0.1] [--port N]`` creates (and at exit removes) its own image; in the product the
-supervisor creates it.
+:class:`~rt_controller.settings.AdsServerSettings`; what the connections buffer together (write
+buffers and large frames being received) is bounded by ``max_buffered_bytes``
+(docs/robustness-ads.md).
 """
 
 from __future__ import annotations
@@ -28,220 +29,38 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import ipaddress
+import json
 import logging
 import os
 import signal
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import cast
+from typing import Any, cast
 
-from rt_controller.ads.admission import Admission, check_exposure, is_loopback
+from rt_controller.ads.admission import Admission
 from rt_controller.ads.codec import AmsNetId
-from rt_controller.ads.constants import AMS_TCP_PORT, MAX_ADS_SUB_COMMANDS
-from rt_controller.ads.dispatch import DEFAULT_MAX_REPLY_BYTES, Dispatcher, RateLimitedLog
-from rt_controller.ads.framer import DEFAULT_MAX_FRAME_SIZE
-from rt_controller.ads.notifications import (
-    DEFAULT_BYTES_PER_S,
-    DEFAULT_CHECKS_PER_S,
-    DEFAULT_MAX_CLIENT_BYTES,
-    DEFAULT_MAX_NOTIFICATIONS,
-    DEFAULT_MAX_SAMPLE_BYTES,
-    NotificationBudget,
-    Notifier,
-)
+from rt_controller.ads.dispatch import Dispatcher, RateLimitedLog
+from rt_controller.ads.notifications import NotificationBudget, Notifier
 from rt_controller.ads.protocol import FIRST_ROUTER_PORT, AdsProtocol
-from rt_controller.ads.symbols import (
-    DEFAULT_MAX_HANDLES,
-    DEFAULT_MAX_NAME_BYTES,
-    DEFAULT_PATH_CACHE_ENTRIES,
-    PlcMemory,
-    SymbolTable,
-)
+from rt_controller.ads.symbols import PlcMemory, SymbolTable
 from rt_controller.image import ProcessImage
-from shared.errors import ConfigError, ContourTwinError
+from rt_controller.settings import AdsServerSettings, build_ads_settings
+from shared.errors import ConfigError
 from shared.logs import configure_logging
+from shared.process import die_with_parent
 
-__all__ = ["AdsServerConfig", "main", "run_server", "serve"]
+__all__ = ["main", "serve"]
 
 log = logging.getLogger("rt_controller.ads.server")
-
-
-@dataclass(frozen=True)
-class AdsServerConfig:
-    """Settings of the ADS server (validated at construction; raise :class:`ConfigError`).
-
-    Parameters
-    ----------
-    bind_host : str
-        IP address to listen on (loopback by default; 127.0.0.2 etc. for a second emulator).
-    tcp_port : int
-        TCP port, 48898 by default (0 = any free port, logged when listening).
-    ams_net_id : str or None
-        The server's AMS NetId; None = ``bind_host + ".1.1"``.
-    max_connections : int
-        Connections served at once (see ``evict_idle_s`` for who gives way).
-    max_connections_per_host : int
-        Connections served at once from one IP address.
-    idle_timeout_s : float
-        A connection that sends nothing (and takes no notification) for this long is closed.
-    evict_idle_s : float
-        At a connection limit, a connection idle this long (or that never sent a request)
-        makes room for a new one.
-    max_frame_bytes : int
-        Largest AMS/TCP length field accepted (AMS header + ADS data); a longer frame closes
-        the connection (corrupt stream).
-    max_notifications_per_client : int
-        Notifications per connection (Beckhoff: 550 per ADS port); one more answers 0x716.
-    allowed_net_ids : tuple of str
-        Source NetIds allowed to send requests; empty = all.
-    allowed_hosts : tuple of str
-        Client IP addresses allowed to connect; empty = loopback peers only (or any host
-        with ``allow_any_host``).
-    allow_any_host : bool
-        Accept any host when ``allowed_hosts`` is empty: the explicit opt-out a server bound
-        beyond loopback needs without an allow-list (logged as a warning at start).
-    notification_min_cycle_ms : float
-        Shortest notifier cycle; requested cycle times below it (and 0) run at this rate.
-    notification_first_delay_ms : float
-        Delay of a new notification's first sample (AdsLib registers the callback only after
-        the AddDeviceNotification reply).
-    max_handles_per_client : int
-        Symbol handles open per connection; one more answers 0x716.
-    max_sum_commands : int
-        Sub-commands per sum request (0xF080-0xF082); more answers 0x70B.
-    write_buffer_high_bytes : int
-        Transport write-buffer high-water mark: above it the connection answers nothing more,
-        reading pauses and its notification samples are dropped until it drains to a quarter.
-    max_reply_bytes : int
-        Longest reply data; a request whose reply would be longer answers 0x705.
-    max_frames_per_turn : int
-        Frames of one connection answered per event-loop turn; the rest wait for the next.
-    max_buffered_bytes : int
-        What all connections may buffer together (write buffers and frames longer than the
-        64 KiB receive buffer); a reply over 64 KiB beyond it answers 0x707, a large frame
-        waits (reading paused) until there is room.
-    max_symbol_name_bytes : int
-        Longest symbol or type name in a by-name request; longer answers 0x705.
-    symbol_path_cache_entries : int
-        Resolved array-element paths cached server-wide (the oldest gives way).
-    max_notification_sample_bytes : int
-        Longest notification sample; longer answers 0x705.
-    max_notification_bytes_per_client : int
-        Sum of a connection's notification lengths; beyond answers 0x716.
-    notification_bytes_per_s : int
-        Sample bytes sent to one connection per second.
-    notification_checks_per_s : int
-        Notifications examined for one connection per second.
-    """
-
-    bind_host: str = "127.0.0.1"
-    tcp_port: int = AMS_TCP_PORT
-    ams_net_id: str | None = None
-    max_connections: int = 32
-    max_connections_per_host: int = 16
-    idle_timeout_s: float = 60.0
-    evict_idle_s: float = 1.0
-    max_frame_bytes: int = DEFAULT_MAX_FRAME_SIZE
-    max_notifications_per_client: int = DEFAULT_MAX_NOTIFICATIONS
-    allowed_net_ids: tuple[str, ...] = ()
-    allowed_hosts: tuple[str, ...] = ()
-    allow_any_host: bool = False
-    notification_min_cycle_ms: float = 1.0
-    notification_first_delay_ms: float = 5.0
-    max_handles_per_client: int = DEFAULT_MAX_HANDLES
-    max_sum_commands: int = MAX_ADS_SUB_COMMANDS
-    write_buffer_high_bytes: int = 256 << 10
-    max_reply_bytes: int = DEFAULT_MAX_REPLY_BYTES
-    max_buffered_bytes: int = 8 << 20
-    max_frames_per_turn: int = 64
-    max_symbol_name_bytes: int = DEFAULT_MAX_NAME_BYTES
-    symbol_path_cache_entries: int = DEFAULT_PATH_CACHE_ENTRIES
-    max_notification_sample_bytes: int = DEFAULT_MAX_SAMPLE_BYTES
-    max_notification_bytes_per_client: int = DEFAULT_MAX_CLIENT_BYTES
-    notification_bytes_per_s: int = DEFAULT_BYTES_PER_S
-    notification_checks_per_s: int = DEFAULT_CHECKS_PER_S
-
-    def __post_init__(self) -> None:
-        try:
-            ipaddress.ip_address(self.bind_host)
-        except ValueError:
-            raise ConfigError(f"bind_host must be an IP address, got {self.bind_host!r}") from None
-        if not 0 <= self.tcp_port <= 0xFFFF:
-            raise ConfigError(f"tcp_port must be 0..65535, got {self.tcp_port}")
-        net_id_text = self.ams_net_id if self.ams_net_id is not None else self.bind_host + ".1.1"
-        try:
-            net_id = AmsNetId.from_str(net_id_text)
-            allowed = tuple(AmsNetId.from_str(n) for n in self.allowed_net_ids)
-        except ContourTwinError as exc:
-            raise ConfigError(f"ADS server settings: {exc}") from None
-        for host in self.allowed_hosts:
-            try:
-                ipaddress.ip_address(host)
-            except ValueError:
-                raise ConfigError(f"allowed_hosts entries must be IPs, got {host!r}") from None
-        for name in (
-            "max_connections",
-            "max_connections_per_host",
-            "max_notifications_per_client",
-            "max_handles_per_client",
-            "max_sum_commands",
-            "write_buffer_high_bytes",
-            "max_reply_bytes",
-            "max_buffered_bytes",
-            "max_frames_per_turn",
-            "max_symbol_name_bytes",
-            "max_notification_sample_bytes",
-            "max_notification_bytes_per_client",
-            "notification_bytes_per_s",
-            "notification_checks_per_s",
-        ):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.symbol_path_cache_entries < 0:
-            raise ConfigError(
-                f"symbol_path_cache_entries must be >= 0, got {self.symbol_path_cache_entries}"
-            )
-        for name in ("idle_timeout_s", "evict_idle_s"):
-            value = getattr(self, name)
-            if not (value > 0 and value < float("inf")):
-                raise ConfigError(f"{name} must be a finite number > 0 s, got {value}")
-        try:
-            check_exposure(self.bind_host, self.allowed_hosts, self.allow_any_host)
-        except ConfigError as exc:
-            raise ConfigError(f"ADS server settings: {exc}") from None
-        if self.max_frame_bytes < 64:
-            raise ConfigError(f"max_frame_bytes must be at least 64, got {self.max_frame_bytes}")
-        if not self.notification_min_cycle_ms > 0:
-            raise ConfigError(
-                f"notification_min_cycle_ms must be > 0, got {self.notification_min_cycle_ms}"
-            )
-        if not self.notification_first_delay_ms >= 0:
-            raise ConfigError(
-                f"notification_first_delay_ms must be >= 0, got {self.notification_first_delay_ms}"
-            )
-        object.__setattr__(self, "ams_net_id", str(net_id))
-        object.__setattr__(self, "allowed_net_ids", tuple(str(n) for n in allowed))
-
-    @property
-    def net_id(self) -> AmsNetId:
-        """``ams_net_id`` parsed."""
-        return AmsNetId.from_str(str(self.ams_net_id))
-
-    @property
-    def open_to_any_host(self) -> bool:
-        """True if a peer beyond loopback may connect with no allow-list (the opt-out)."""
-        return self.allow_any_host and not self.allowed_hosts and not is_loopback(self.bind_host)
 
 
 class _Server:
     """Connection bookkeeping: the :class:`~rt_controller.ads.protocol.ConnectionHooks`."""
 
-    def __init__(self, config: AdsServerConfig, image: ProcessImage) -> None:
+    def __init__(self, config: AdsServerSettings, image: ProcessImage) -> None:
         self.config = config
-        self.net_id = config.net_id
+        self.net_id = AmsNetId.from_str(config.net_id)
         self.max_frame_bytes = config.max_frame_bytes
         self.write_buffer_high_bytes = config.write_buffer_high_bytes
         self.max_buffered_bytes = config.max_buffered_bytes
@@ -384,13 +203,13 @@ class _Server:
 
 
 async def serve(
-    config: AdsServerConfig, image: ProcessImage, stop: asyncio.Event | None = None
+    config: AdsServerSettings, image: ProcessImage, stop: asyncio.Event | None = None
 ) -> None:
     """Serve ADS on ``config.bind_host:config.tcp_port`` until ``stop`` is set (or cancelled).
 
     Parameters
     ----------
-    config : AdsServerConfig
+    config : AdsServerSettings
     image : ProcessImage
         Attached process image (the caller closes it).
     stop : asyncio.Event or None
@@ -412,7 +231,7 @@ async def serve(
             host,
             port,
         )
-    log.info("ads server listening on %s:%d net id %s", host, port, config.ams_net_id)
+    log.info("ads server listening on %s:%d net id %s", host, port, config.net_id)
     try:
         if stop is None:
             await asyncio.Future()
@@ -430,15 +249,11 @@ async def serve(
         await asyncio.sleep(0)
 
 
-def _ensure_logging() -> None:
-    configure_logging("INFO")
-
-
-async def _serve_until_signal(config: AdsServerConfig, image: ProcessImage) -> None:
+async def _serve_until_signal(config: AdsServerSettings, image: ProcessImage) -> None:
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
-    # A signal the parent set to SIG_IGN (the supervisor ignores SIGINT in its children, so
-    # Ctrl-C reaches only the supervisor) stays ignored.
+    # A signal set to SIG_IGN (the server started by the supervisor ignores SIGINT, so Ctrl-C
+    # reaches only the supervisor) stays ignored.
     signals = [s for s in (signal.SIGTERM, signal.SIGINT) if signal.getsignal(s) != signal.SIG_IGN]
     for sig in signals:
         loop.add_signal_handler(sig, stop.set)
@@ -449,23 +264,7 @@ async def _serve_until_signal(config: AdsServerConfig, image: ProcessImage) -> N
             loop.remove_signal_handler(sig)
 
 
-def run_server(config: AdsServerConfig, image_name: str) -> None:
-    """Process entry point: attach the image ``image_name``, serve until SIGTERM/SIGINT.
-
-    Configures logging (INFO to stderr) only if the process has none yet. A signal already
-    set to ``SIG_IGN`` stays ignored.
-    """
-    _ensure_logging()
-    image = ProcessImage.attach(image_name)
-    try:
-        asyncio.run(_serve_until_signal(config, image))
-    finally:
-        image.close()
-    log.info("ads server stopped")
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m rt_controller.ads.server``: serve ``--image NAME`` or a ``--create-image``."""
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m rt_controller.ads.server", description="contour-twin ADS server"
     )
@@ -476,35 +275,51 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="create a zeroed process image of its own (tests, benchmarks); removed at exit",
     )
-    parser.add_argument("--bind", default="127.0.0.1", help="IP to listen on (127.0.0.1)")
-    parser.add_argument("--port", type=int, default=AMS_TCP_PORT, help="TCP port (48898)")
-    parser.add_argument("--net-id", default=None, help="AMS NetId (default: BIND.1.1)")
-    parser.add_argument("--max-connections", type=int, default=32)
-    parser.add_argument("--max-connections-per-host", type=int, default=16)
+    parser.add_argument("--settings", help="AdsServerSettings as JSON (from the supervisor)")
+    parser.add_argument("--parent", type=int, default=0, help="die with this parent process")
+    parser.add_argument("--bind", dest="bind_host", help="IP to listen on (127.0.0.1)")
+    parser.add_argument("--port", dest="tcp_port", type=int, help="TCP port (48898)")
+    parser.add_argument("--net-id", dest="ams_net_id", help="AMS NetId (default: BIND.1.1)")
+    parser.add_argument("--max-connections", type=int)
+    parser.add_argument("--max-connections-per-host", type=int)
     parser.add_argument(
         "--allow-any-host",
         action="store_true",
+        default=None,
         help="accept any host when bound beyond loopback without an allow-list",
     )
     parser.add_argument("--log-level", default="INFO")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The ADS server process: serve ``--image NAME`` (the supervisor's child) or a
+    ``--create-image`` of its own until SIGTERM/SIGINT. Exit code 0 after a clean stop, 2 for
+    bad settings."""
+    parser = _parser()
     args = parser.parse_args(argv)
     configure_logging(args.log_level)
+    if args.parent:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the supervisor's to handle
+        die_with_parent(args.parent)
     try:
-        config = AdsServerConfig(
-            bind_host=args.bind,
-            tcp_port=args.port,
-            ams_net_id=args.net_id,
+        base: dict[str, Any] = json.loads(args.settings) if args.settings else {}
+        config = build_ads_settings(
+            base,
+            bind_host=args.bind_host,
+            tcp_port=args.tcp_port,
+            ams_net_id=args.ams_net_id,
             max_connections=args.max_connections,
             max_connections_per_host=args.max_connections_per_host,
             allow_any_host=args.allow_any_host,
         )
-    except ConfigError as exc:
+    except (ConfigError, ValueError) as exc:
         parser.error(str(exc))
-    if not args.create_image:
-        run_server(config, args.image)
-        return 0
-    image = ProcessImage.create(f"ct_ads_{os.getpid()}_{time.monotonic_ns() & 0xFFFFFF:06x}")
-    log.info("created process image %s", image.name)
+    if args.create_image:
+        image = ProcessImage.create(f"ct_ads_{os.getpid()}_{time.monotonic_ns() & 0xFFFFFF:06x}")
+        log.info("created process image %s", image.name)
+    else:
+        image = ProcessImage.attach(args.image)
     try:
         asyncio.run(_serve_until_signal(config, image))
     finally:

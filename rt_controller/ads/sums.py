@@ -4,7 +4,7 @@ entry count): the request entries decoded, the replies encoded. Pure: no I/O."""
 from __future__ import annotations
 
 import struct
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import NamedTuple
 
 from rt_controller.ads.constants import MAX_ADS_SUB_COMMANDS
@@ -14,6 +14,7 @@ from shared.errors import ProtocolError
 __all__ = [
     "SumReadItem",
     "SumReadWriteItem",
+    "SumReadWriteReply",
     "SumWriteItem",
     "decode_sum_read_request",
     "decode_sum_read_write_request",
@@ -21,6 +22,7 @@ __all__ = [
     "encode_sum_read_response",
     "encode_sum_read_write_response",
     "encode_sum_write_response",
+    "sum_read_response_size",
 ]
 
 _U32 = struct.Struct("<I")
@@ -139,62 +141,119 @@ def decode_sum_read_write_request(
     return tuple(items_rw)
 
 
+def sum_read_response_size(requests: Sequence[SumReadItem]) -> int:
+    """Bytes of the sum-read reply to ``requests`` (known before any entry is executed)."""
+    return 4 * len(requests) + sum(r.length for r in requests)
+
+
 def encode_sum_read_response(
-    requests: Sequence[SumReadItem], replies: Sequence[tuple[int, ReadableBuffer]]
-) -> bytes:
+    requests: Sequence[SumReadItem], replies: Iterable[tuple[int, ReadableBuffer]]
+) -> bytearray:
     """Read data of a sum-read reply: n x result u32, then n blocks at the *requested* sizes.
 
     Parameters
     ----------
     requests : sequence of SumReadItem
         The decoded sub-requests.
-    replies : sequence of (result, data)
-        One per request. A successful entry's data must be exactly ``length`` bytes; a failed
-        entry's data is ignored and its block is zero-filled (clients index by requested size).
+    replies : iterable of (result, data)
+        One per request, taken in order (a generator runs each entry as its turn comes, after
+        the reply has been allocated). A successful entry's data is at most ``length`` bytes
+        (a shorter value is zero-padded, as TwinCAT pads a STRING read past its size); a
+        failed entry's data is ignored and its block is zero-filled (clients index by
+        requested size).
     """
     n = len(requests)
-    if len(replies) != n:
-        raise ProtocolError(f"sum read: {len(replies)} replies for {n} requests")
-    out = bytearray(4 * n + sum(r.length for r in requests))
+    out = bytearray(sum_read_response_size(requests))
     pos = 4 * n
-    for i, (request, (result, data)) in enumerate(zip(requests, replies, strict=True)):
-        _U32.pack_into(out, 4 * i, result)
+    done = 0
+    for i, (request, (result, data)) in enumerate(zip(requests, replies, strict=False)):
         if result == 0:
-            if len(data) != request.length:
+            if len(data) > request.length:
                 raise ProtocolError(
                     f"sum read: entry {i} data is {len(data)} bytes, requested {request.length}"
                 )
-            out[pos : pos + request.length] = data
+            out[pos : pos + len(data)] = data
+        else:
+            _U32.pack_into(out, 4 * i, result)
         pos += request.length
-    return bytes(out)
+        done = i + 1
+    if done != n:
+        raise ProtocolError(f"sum read: {done} replies for {n} requests")
+    return out
 
 
-def encode_sum_write_response(results: Sequence[int]) -> bytes:
-    """Read data of a sum-write reply: one result u32 per sub-request."""
+def encode_sum_write_response(results: Iterable[int]) -> bytes:
+    """Read data of a sum-write reply: one result u32 per sub-request (taken in order)."""
     return b"".join(_RESULT_OK if r == 0 else _U32.pack(r) for r in results)
 
 
-def encode_sum_read_write_response(
-    requests: Sequence[SumReadWriteItem], replies: Sequence[tuple[int, ReadableBuffer]]
-) -> bytes:
-    """Read data of a sum read-write reply: n x (result u32, length u32), then the data blocks.
+class SumReadWriteReply:
+    """A sum read-write reply built entry by entry: n x (result u32, length u32), then the data
+    blocks at their actual lengths (a failed entry has length 0 and no block).
 
-    Blocks are at their actual lengths (a failed entry has length 0 and no block). A block
-    longer than its sub-request's ``read_length`` is rejected.
+    The server adds each entry as it runs it and stops as soon as the reply would exceed
+    ``max_bytes`` (:class:`ProtocolError`); :attr:`size` is known before :meth:`encode` joins
+    the blocks, so a reply bound can be checked before the reply is allocated.
+
+    Parameters
+    ----------
+    count : int
+        Sub-requests (the request's index offset).
+    max_bytes : int or None
+        Longest reply accepted; None: no bound.
     """
-    n = len(requests)
-    if len(replies) != n:
-        raise ProtocolError(f"sum read-write: {len(replies)} replies for {n} requests")
-    heads: list[bytes] = []
-    blocks: list[ReadableBuffer] = []
-    for i, (request, (result, data)) in enumerate(zip(requests, replies, strict=True)):
-        length = len(data) if result == 0 else 0
-        if length > request.read_length:
+
+    __slots__ = ("_blocks", "_heads", "_index", "_max_bytes", "size")
+
+    def __init__(self, count: int, max_bytes: int | None = None) -> None:
+        self._heads = bytearray(8 * count)
+        self._blocks: list[ReadableBuffer] = []
+        self._index = 0
+        self._max_bytes = max_bytes
+        self.size = 8 * count
+        """Bytes of the reply so far (heads of every entry and the blocks added)."""
+        self._check()
+
+    def _check(self) -> None:
+        if self._max_bytes is not None and self.size > self._max_bytes:
             raise ProtocolError(
-                f"sum read-write: entry {i} data is {length} bytes, read_length is "
+                f"sum read-write: reply of {self.size} bytes exceeds {self._max_bytes}"
+            )
+
+    def add(self, result: int, data: ReadableBuffer = b"") -> None:
+        """The next entry's result and, if ``result`` is 0, its data."""
+        i = self._index
+        if 8 * i >= len(self._heads):
+            raise ProtocolError(f"sum read-write: more than {len(self._heads) // 8} replies")
+        length = len(data) if result == 0 else 0
+        _U32_U32.pack_into(self._heads, 8 * i, result, length)
+        self._index = i + 1
+        if length:
+            self._blocks.append(data)
+            self.size += length
+            self._check()
+
+    def encode(self) -> bytes:
+        """The reply's bytes (every entry added)."""
+        count = len(self._heads) // 8
+        if self._index != count:
+            raise ProtocolError(f"sum read-write: {self._index} replies for {count} requests")
+        return b"".join((self._heads, *self._blocks))
+
+
+def encode_sum_read_write_response(
+    requests: Sequence[SumReadWriteItem], replies: Iterable[tuple[int, ReadableBuffer]]
+) -> bytes:
+    """Read data of a sum read-write reply (see :class:`SumReadWriteReply`).
+
+    A block longer than its sub-request's ``read_length`` is rejected.
+    """
+    reply = SumReadWriteReply(len(requests))
+    for i, (request, (result, data)) in enumerate(zip(requests, replies, strict=False)):
+        if result == 0 and len(data) > request.read_length:
+            raise ProtocolError(
+                f"sum read-write: entry {i} data is {len(data)} bytes, read_length is "
                 f"{request.read_length}"
             )
-        heads.append(_U32_U32.pack(result, length))
-        if length:
-            blocks.append(data)
-    return b"".join(heads) + b"".join(blocks)
+        reply.add(result, data)
+    return reply.encode()

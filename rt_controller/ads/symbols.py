@@ -17,20 +17,27 @@ for writes to read-only symbols; 0x723 "access denied" is left to authentication
 from __future__ import annotations
 
 import re
-import struct
 from bisect import bisect_right
 from collections.abc import Iterable
 from dataclasses import dataclass
 
 from rt_controller.ads.codec import (
+    HANDLE_SIZE,
+    UPLOAD_INFO2_SIZES,
+    UPLOAD_INFO_SIZE,
     AdsDataTypeEntry,
     AdsSymbolEntry,
     ArrayInfo,
     ReadableBuffer,
+    decode_handle,
     encode_data_type_entry,
     encode_data_type_upload,
+    encode_handle_reply,
+    encode_handle_tail,
     encode_symbol_entry,
     encode_symbol_upload,
+    encode_upload_info,
+    encode_upload_info2,
 )
 from rt_controller.ads.constants import (
     ADSDATATYPEFLAG_DATAITEM,
@@ -51,18 +58,16 @@ from rt_controller.ads.constants import (
     AdsErrorCode,
 )
 from rt_controller.image import ProcessImage
+from rt_controller.layout import overlaps_status, status_range
 from shared.ads_contract import (
     IMAGE_SIZE,
     INDEXGROUP_DATA,
-    ST_TWIN_STATUS,
     STRUCT_TYPES,
-    SYM_STATUS,
     SYMBOLS,
     Access,
     BaseType,
     StructType,
     Symbol,
-    symbol,
 )
 from shared.errors import ConfigError
 
@@ -87,7 +92,7 @@ SYMBOL_VERSION = 1
 #: Code page announced in the 64-byte upload info: names are Windows-1252 (TwinCAT's default).
 UPLOAD_INFO_ENCODING_CP1252 = 1252
 #: Default for the per-connection symbol handle limit.
-DEFAULT_MAX_HANDLES = 10_000
+DEFAULT_MAX_HANDLES = 1000
 #: Default for the number of array-element paths (``aCommands[17].nCycle``) cached per table;
 #: the oldest entry makes room for a new one. Names that resolve to nothing are not cached.
 DEFAULT_PATH_CACHE_ENTRIES = 4096
@@ -105,15 +110,8 @@ _NOT_PERMITTED = int(_E.INVALID_ACCESS)
 _UNSUPPORTED = int(_E.SERVICE_NOT_SUPPORTED)
 _NO_HANDLES = int(_E.NO_MORE_HANDLES)
 
-_U32 = struct.Struct("<I")
-_HANDLE_EXT_TAIL = struct.Struct("<IIH")  # size, typeDecoration, typeNameLen (after the handle)
-_UPLOAD_INFO2 = struct.Struct("<16I")
-_UPLOAD_INFO = struct.Struct("<II")
 _EMPTY = b""
 
-_STATUS = symbol(SYM_STATUS)
-_STATUS_START = _STATUS.offset
-_STATUS_END = _STATUS.offset + ST_TWIN_STATUS.size
 
 # One path segment after the root symbol: ".member" or "[index]".
 _JOINS = (b"", b".", b"[")
@@ -194,7 +192,6 @@ def _make_info(
             array_info=_array_info(count),
         )
     )
-    raw_type = type_name.encode("cp1252")
     return SymbolInfo(
         name=name,
         type_name=type_name,
@@ -202,9 +199,9 @@ def _make_info(
         size=size,
         ads_type=_ads_type(type_),
         writable=writable,
-        seqlocked=offset < _STATUS_END and offset + size > _STATUS_START,
+        seqlocked=overlaps_status(offset, size),
         entry=entry,
-        handle_tail=_HANDLE_EXT_TAIL.pack(size, 0, len(raw_type)) + raw_type + b"\x00",
+        handle_tail=encode_handle_tail(size, type_name),
     )
 
 
@@ -456,22 +453,16 @@ class SymbolTable:
 
     def upload_info2(self, read_length: int) -> tuple[int, bytes]:
         """0xF00F reply: exactly 64, 24 or 8 bytes, the largest that fits ``read_length``."""
-        if read_length < 8:
+        if read_length < min(UPLOAD_INFO2_SIZES):
             return _BAD_SIZE, _EMPTY
-        full = _UPLOAD_INFO2.pack(
+        return _OK, encode_upload_info2(
             self.symbol_count,
             len(self.symbol_upload),
             self.data_type_count,
             len(self.data_type_upload),
-            0,  # max dynamic symbols
-            0,  # used dynamic symbols
-            0,  # invalid dynamic symbols
             UPLOAD_INFO_ENCODING_CP1252,
-            0,  # flags
-            *([0] * 7),
+            read_length,
         )
-        size = 64 if read_length >= 64 else 24 if read_length >= 24 else 8
-        return _OK, full[:size]
 
 
 def _data_types(
@@ -605,20 +596,20 @@ class PlcMemory:
     @property
     def status_range(self) -> tuple[int, int]:
         """Image offsets [start, end) of ``GVL_Twin.stStatus``, read under the seqlock."""
-        return _STATUS_START, _STATUS_END
+        return status_range()
 
     # ------------------------------------------------------------------ raw memory
     def view(self, offset: int, length: int, seqlocked: bool | None = None) -> ReadableBuffer:
         """Bytes of PLC memory (bounds already checked): a view, or a seqlock-consistent copy."""
         if seqlocked is None:
-            seqlocked = offset < _STATUS_END and offset + length > _STATUS_START
+            seqlocked = overlaps_status(offset, length)
         if seqlocked:
             return self._image.read(offset, length)
         return self._mem[offset : offset + length]
 
     def overlaps_status(self, offset: int, length: int) -> bool:
         """True if the range touches ``GVL_Twin.stStatus`` (read it under the seqlock)."""
-        return offset < _STATUS_END and offset + length > _STATUS_START
+        return overlaps_status(offset, length)
 
     # ------------------------------------------------------------------ services
     def read(
@@ -648,9 +639,9 @@ class PlcMemory:
         if group == ADSIGRP_SYM_UPLOADINFO2:
             return table.upload_info2(length)
         if group == ADSIGRP_SYM_UPLOADINFO:
-            if length < _UPLOAD_INFO.size:
+            if length < UPLOAD_INFO_SIZE:
                 return _BAD_SIZE, _EMPTY
-            return _OK, _UPLOAD_INFO.pack(table.symbol_count, len(table.symbol_upload))
+            return _OK, encode_upload_info(table.symbol_count, len(table.symbol_upload))
         if group == ADSIGRP_SYM_VERSION:
             if length < 1:
                 return _BAD_SIZE, _EMPTY
@@ -672,9 +663,9 @@ class PlcMemory:
                 return _NOT_FOUND
             return self._write_symbol(info, data)
         if group == ADSIGRP_SYM_RELEASEHND:
-            if len(data) != 4:
+            if len(data) != HANDLE_SIZE:
                 return _BAD_SIZE
-            return _OK if handles.release(_U32.unpack_from(data)[0]) else _NOT_FOUND
+            return _OK if handles.release(decode_handle(data)) else _NOT_FOUND
         if group in _READ_ONLY_GROUPS or group in _NAME_GROUPS:
             return _UNSUPPORTED
         return _BAD_GROUP
@@ -700,15 +691,13 @@ class PlcMemory:
                 return _NOT_FOUND, _EMPTY
             # pyads asks rlen 4 (u32 handle only); ads-client asks 0xFFFFFFFF (single) or
             # 0xFFFF (inside a sum read-write) and parses the extended reply.
-            extended = read_length >= 4 + len(info.handle_tail)
-            if read_length < 4:
+            extended = read_length >= HANDLE_SIZE + len(info.handle_tail)
+            if read_length < HANDLE_SIZE:
                 return _BAD_SIZE, _EMPTY
             handle = handles.create(info)
             if handle is None:
                 return _NO_HANDLES, _EMPTY
-            if extended:
-                return _OK, _U32.pack(handle) + info.handle_tail
-            return _OK, _U32.pack(handle)
+            return _OK, encode_handle_reply(handle, info.handle_tail if extended else b"")
         if group == ADSIGRP_SYM_INFOBYNAMEEX:
             info = table.lookup(data)
             if info is None:

@@ -20,8 +20,9 @@ from pathlib import Path
 from rt_controller.ads import codec
 from rt_controller.ads.codec import AmsHeader, AmsNetId
 from rt_controller.ads.constants import PORT_TC3PLC1, STATE_FLAGS_REQUEST
-from rt_controller.ads.server import AdsServerConfig, serve
+from rt_controller.ads.server import serve
 from rt_controller.image import ProcessImage
+from rt_controller.settings import AdsServerSettings
 
 ROOT = Path(__file__).resolve().parents[2]
 READY = "ads server listening on "
@@ -169,7 +170,7 @@ def notification_req(
 
 
 @asynccontextmanager
-async def running(config: AdsServerConfig, image: ProcessImage) -> AsyncIterator[None]:
+async def running(config: AdsServerSettings, image: ProcessImage) -> AsyncIterator[None]:
     """``serve()`` in this event loop until the block ends; it accepts connections on entry."""
     stop = asyncio.Event()
     task = asyncio.create_task(serve(config, image, stop))

@@ -45,10 +45,9 @@ from rt_controller.ads.constants import (
 from rt_controller.ads.dispatch import LARGE_REPLY_BYTES, ConnectionState, Dispatcher
 from rt_controller.ads.notifications import NotificationBudget, Notifier
 from rt_controller.ads.protocol import AdsProtocol
-from rt_controller.ads.server import AdsServerConfig
 from rt_controller.ads.symbols import PlcMemory, SymbolTable
 from rt_controller.image import ProcessImage
-from rt_controller.settings import RtSettings
+from rt_controller.settings import AdsServerSettings, RtSettings
 from shared.ads_contract import IMAGE_SIZE, INDEXGROUP_DATA, symbol
 from shared.errors import ConfigError
 
@@ -322,10 +321,10 @@ def test_exposure_policy() -> None:
     check_exposure("127.0.0.1", (), False)
     with pytest.raises(ConfigError, match="allowed_hosts"):
         check_exposure("0.0.0.0", (), False)
-    with pytest.raises(ConfigError):
-        AdsServerConfig(bind_host="0.0.0.0")
-    assert AdsServerConfig(bind_host="0.0.0.0", allow_any_host=True).open_to_any_host
-    assert not AdsServerConfig(bind_host="0.0.0.0", allowed_hosts=("10.0.0.6",)).open_to_any_host
+    with pytest.raises(ValidationError, match="allow_any_host"):
+        AdsServerSettings(bind_host="0.0.0.0")
+    assert AdsServerSettings(bind_host="0.0.0.0", allow_any_host=True).open_to_any_host
+    assert not AdsServerSettings(bind_host="0.0.0.0", allowed_hosts=("10.0.0.6",)).open_to_any_host
     files = {
         "machine_file": ROOT / "machines/well_damped_ac_head.toml",
         "plant_file": ROOT / "plants/mismatch.toml",
@@ -345,7 +344,7 @@ def test_idle_connections_never_lock_a_new_client_out(image: ProcessImage) -> No
     """The issue's reproducer: 16 idle connections, then a 17th client from the same host:
     refused while the others are fresh, served once one has been idle ``evict_idle_s``; a
     client from another host is served at once."""
-    config = AdsServerConfig(tcp_port=free_port(), max_connections_per_host=16, evict_idle_s=0.3)
+    config = AdsServerSettings(tcp_port=free_port(), max_connections_per_host=16, evict_idle_s=0.3)
 
     async def main() -> None:
         async with running(config, image):
@@ -375,7 +374,7 @@ def test_idle_connections_never_lock_a_new_client_out(image: ProcessImage) -> No
 
 
 def test_idle_timeout_closes_silent_connections(image: ProcessImage) -> None:
-    config = AdsServerConfig(tcp_port=free_port(), idle_timeout_s=0.2)
+    config = AdsServerSettings(tcp_port=free_port(), idle_timeout_s=0.2)
 
     async def main() -> None:
         async with running(config, image):

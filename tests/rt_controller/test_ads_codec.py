@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import pytest
 from hypothesis import given, settings
@@ -618,6 +618,52 @@ def test_malformed_device_notifications(payload: bytes, message: str) -> None:
         codec.decode_device_notification(payload)
 
 
+def test_device_data_and_system_state_golden_bytes() -> None:
+    # 0xF100: adsState u16 (5 = RUN), deviceState u16.
+    assert codec.encode_device_data(AdsState.RUN, 0x0102) == _hex("0500 0201")
+    assert len(codec.encode_device_data(0, 0)) == codec.DEVICE_DATA_SIZE == 4
+    # Port 10000, IG 0xF0: adsState, deviceState, restartIndex, version, revision, build,
+    # platform, osType, flags, reserved.
+    state = codec.encode_system_state_ex(AdsState.RUN, 0, (3, 1, 4024), restart_index=2)
+    assert state == _hex("0500 0000 0200 03 01 b80f 00 00 0000 0000")
+    assert len(state) == codec.SYSTEM_STATE_EX_SIZE == 16
+
+
+def test_symbol_handle_and_upload_info_golden_bytes() -> None:
+    tail = codec.encode_handle_tail(8, "LREAL")
+    # size u32, typeDecoration u32, typeNameLen u16, "LREAL" + NUL
+    assert tail == _hex("08000000 00000000 0500 4c5245414c00")
+    assert codec.encode_handle_reply(0x101) == _hex("01010000")
+    assert codec.encode_handle_reply(0x101, tail) == _hex("01010000") + tail
+    assert codec.decode_handle(_hex("01010000")) == 0x101
+    with pytest.raises(ProtocolError, match="payload is 3 bytes, expected 4"):
+        codec.decode_handle(bytes(3))
+    assert codec.encode_upload_info(13, 0x1234) == _hex("0d000000 34120000")
+    full = codec.encode_upload_info2(13, 0x1234, 7, 0x400, 1252)
+    assert full == _hex(
+        "0d000000 34120000 07000000 00040000"  # symbols, their bytes, types, their bytes
+        "00000000 00000000 00000000 e4040000"  # dynamic symbols (max, used, invalid), cp 1252
+        "00000000" + "00000000" * 7  # flags, reserved
+    )
+    assert codec.encode_upload_info2(13, 0x1234, 7, 0x400, 1252, 63) == full[:24]
+    assert codec.encode_upload_info2(13, 0x1234, 7, 0x400, 1252, 8) == full[:8]
+    with pytest.raises(ProtocolError, match="below 8 bytes"):
+        codec.encode_upload_info2(13, 0x1234, 7, 0x400, 1252, 7)
+
+
+def test_router_frames_golden_bytes() -> None:
+    assert codec.unpack_ams_tcp_header(_hex("0010 02000000 1f00")) == (0x1000, 2)
+    assert codec.decode_port_connect_request(_hex("1f00")) == 31
+    assert codec.decode_port_connect_request(b"") == 0
+    # AMS/TCP prefix (0x1000, length 8), the client's NetId, the port handed out.
+    assert codec.encode_port_connect_reply(bytes([127, 0, 0, 1, 1, 1]), 32768) == _hex(
+        "0010 08000000 7f0000010101 0080"
+    )
+    assert codec.encode_local_net_id_reply(bytes([10, 0, 0, 2, 1, 1])) == _hex(
+        "0210 06000000 0a0000020101"
+    )
+
+
 def test_filetime_conversions() -> None:
     assert codec.filetime_from_unix_ns(0) == 116_444_736_000_000_000
     # 2024-01-01T00:00:00Z = 1 704 067 200 s after the Unix epoch
@@ -647,11 +693,48 @@ def test_sum_read_request_and_reply() -> None:
     )
 
 
-def test_sum_read_reply_rejects_wrong_sizes() -> None:
-    with pytest.raises(ProtocolError, match="entry 1 data is 2 bytes, requested 4"):
-        codec.encode_sum_read_response(SUM_READ_ITEMS, [(0, bytes(8)), (0, bytes(2))])
+def test_sum_read_reply_pads_short_values_and_rejects_long_ones() -> None:
+    # A value shorter than requested (a STRING read past its size) is zero-padded in place.
+    short = codec.encode_sum_read_response(SUM_READ_ITEMS, [(0, bytes(8)), (0, b"\x07\x08")])
+    assert short == _hex("00000000 00000000000000000000000007080000")
+    assert codec.sum_read_response_size(SUM_READ_ITEMS) == len(short) == 20
+    with pytest.raises(ProtocolError, match="entry 1 data is 5 bytes, requested 4"):
+        codec.encode_sum_read_response(SUM_READ_ITEMS, [(0, bytes(8)), (0, bytes(5))])
     with pytest.raises(ProtocolError, match="1 replies for 2 requests"):
         codec.encode_sum_read_response(SUM_READ_ITEMS, [(0, bytes(8))])
+
+
+def test_sum_read_reply_runs_entries_after_allocating() -> None:
+    """The server hands the codec a generator: each entry runs when its turn comes."""
+    ran: list[int] = []
+
+    def entries() -> Iterator[tuple[int, bytes]]:
+        for i, item in enumerate(SUM_READ_ITEMS):
+            ran.append(i)
+            yield 0, bytes(item.length)
+
+    assert len(codec.encode_sum_read_response(SUM_READ_ITEMS, entries())) == 20
+    assert ran == [0, 1]
+    assert codec.encode_sum_write_response(iter([0, 0x704, 0])) == _hex(
+        "00000000 04070000 00000000"
+    )
+
+
+def test_sum_read_write_reply_built_entry_by_entry() -> None:
+    reply = codec.SumReadWriteReply(2, max_bytes=24)
+    reply.add(0, _hex("01010000"))
+    reply.add(AdsErrorCode.SYMBOL_NOT_FOUND, b"ignored: failed entries carry no data")
+    assert reply.size == 20
+    assert reply.encode() == _hex("00000000 0400000010070000 0000000001010000")
+    with pytest.raises(ProtocolError, match="reply of 24 bytes exceeds 23"):
+        codec.SumReadWriteReply(3, max_bytes=23)  # the heads alone do not fit
+    bounded = codec.SumReadWriteReply(1, max_bytes=10)
+    with pytest.raises(ProtocolError, match="reply of 11 bytes exceeds 10"):
+        bounded.add(0, bytes(3))
+    unfinished = codec.SumReadWriteReply(2)
+    unfinished.add(0)
+    with pytest.raises(ProtocolError, match="1 replies for 2 requests"):
+        unfinished.encode()
 
 
 def test_sum_write_request_and_reply() -> None:

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import struct
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 
 import pytest
 
@@ -262,6 +263,14 @@ def test_settings_are_validated(image: ProcessImage) -> None:
         ClientNotifications(Notifier(image), -1)
 
 
+async def until(predicate: Callable[[], bool], timeout_s: float = 10.0) -> None:
+    """Poll ``predicate`` on the event loop until it holds (AssertionError after the timeout)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        await asyncio.sleep(0.005)
+
+
 def test_the_task_delivers_and_survives_errors(image: ProcessImage) -> None:
     errors: list[BaseException] = []
 
@@ -278,11 +287,12 @@ def test_the_task_delivers_and_survives_errors(image: ProcessImage) -> None:
         broken.add(ROUTE_B, 0, 8, ADSTRANS_SERVERCYCLE, 20_000, source=bug)
         client = notifier.client(10, sink)
         client.add(ROUTE_A, 0, 8, ADSTRANS_SERVERCYCLE, 20_000)  # 2 ms
-        await asyncio.sleep(0.05)  # the broken client is polled first: the other still gets data
+        # The broken client is polled first: the other still gets data.
+        await until(lambda: len(sink.frames) >= 10 and bool(errors))
         during = len(sink.frames)
         broken.close()
         before = len(sink.frames)
-        await asyncio.sleep(0.05)
+        await until(lambda: len(sink.frames) - before >= 10)
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
             await task
@@ -290,5 +300,5 @@ def test_the_task_delivers_and_survives_errors(image: ProcessImage) -> None:
 
     during, before, after = asyncio.run(main())
     assert errors and isinstance(errors[0], ZeroDivisionError)
-    assert during >= 10  # 50 ms at 2 ms, on a noisy shared machine
+    assert during >= 10
     assert after - before >= 10

@@ -1,4 +1,4 @@
-"""AdsServerConfig validation and ``serve()`` in-process over real loopback sockets:
+"""AdsServerSettings validation and ``serve()`` in-process over real loopback sockets:
 ready line, admission (allowed hosts, connection limit), NetId allow-list, heartbeat, shutdown."""
 
 from __future__ import annotations
@@ -11,11 +11,12 @@ from typing import Any
 
 import pytest
 from ads_server_helpers import closed_by_server, frame, free_port, read_req, request, running
+from pydantic import ValidationError
 
 from rt_controller.ads.codec import AmsNetId
 from rt_controller.ads.constants import AdsCommand, AdsErrorCode
-from rt_controller.ads.server import AdsServerConfig
 from rt_controller.image import SERVER_HEARTBEAT_OFFSET, ProcessImage
+from rt_controller.settings import AdsServerSettings, RtSettings, build_ads_settings
 from shared.ads_contract import INDEXGROUP_DATA
 from shared.errors import ConfigError
 
@@ -28,13 +29,31 @@ def image() -> Iterator[ProcessImage]:
 
 
 def test_config_defaults() -> None:
-    config = AdsServerConfig()
+    config = AdsServerSettings()
     assert (config.bind_host, config.tcp_port) == ("127.0.0.1", 48898)
-    assert config.ams_net_id == "127.0.0.1.1.1"
+    assert config.net_id == "127.0.0.1.1.1"
     assert config.max_notifications_per_client == 550
+    assert config.max_handles_per_client == 1000
     assert config.notification_min_cycle_ms == 1.0
-    assert AdsServerConfig(bind_host="127.0.0.2").ams_net_id == "127.0.0.2.1.1"
-    assert AdsServerConfig(ams_net_id=" 10.99.0.1.1.1 ").net_id.raw == bytes([10, 99, 0, 1, 1, 1])
+    assert AdsServerSettings(bind_host="127.0.0.2").net_id == "127.0.0.2.1.1"
+    padded = AdsServerSettings(ams_net_id=" 10.99.0.1.1.1 ", allowed_net_ids=(" 1.2.3.4.5.6",))
+    assert padded.net_id == "10.99.0.1.1.1" and padded.allowed_net_ids == ("1.2.3.4.5.6",)
+
+
+def test_the_controller_settings_carry_the_server_settings() -> None:
+    """One tree: RtSettings is AdsServerSettings plus the loop's fields; its ``ads`` part is
+    what the supervisor hands the server, with no field copied by hand."""
+    files = {
+        "machine_file": "well_damped_ac_head",
+        "plant_file": "mismatch",
+    }
+    rt = RtSettings(bind_host="127.0.0.3", max_connections=3, **files)  # type: ignore[arg-type]
+    assert set(AdsServerSettings.model_fields) < set(RtSettings.model_fields)
+    ads = rt.ads
+    assert type(ads) is AdsServerSettings
+    assert (ads.bind_host, ads.max_connections, ads.net_id) == ("127.0.0.3", 3, "127.0.0.3.1.1")
+    assert AdsServerSettings.model_validate_json(ads.model_dump_json()) == ads
+    assert ads.model_dump() == {n: getattr(rt, n) for n in AdsServerSettings.model_fields}
 
 
 @pytest.mark.parametrize(
@@ -56,8 +75,10 @@ def test_config_defaults() -> None:
     ],
 )
 def test_config_is_validated(kwargs: dict[str, Any]) -> None:
-    with pytest.raises(ConfigError):
-        AdsServerConfig(**kwargs)
+    with pytest.raises(ValidationError, match=next(iter(kwargs))):
+        AdsServerSettings(**kwargs)
+    with pytest.raises(ConfigError, match=r"^invalid settings: "):
+        build_ads_settings(**kwargs)
 
 
 def run(coro: Callable[[], Awaitable[None]]) -> None:
@@ -69,7 +90,7 @@ def test_serve_answers_logs_ready_and_stamps_the_heartbeat(
 ) -> None:
     caplog.set_level(logging.INFO, "rt_controller.ads.server")
     port = free_port()
-    config = AdsServerConfig(tcp_port=port)
+    config = AdsServerSettings(tcp_port=port)
 
     async def main() -> None:
         async with running(config, image):
@@ -87,7 +108,7 @@ def test_serve_answers_logs_ready_and_stamps_the_heartbeat(
 
 def test_hosts_outside_the_allow_list_are_closed_at_accept(image: ProcessImage) -> None:
     port = free_port()
-    config = AdsServerConfig(bind_host="127.0.0.1", tcp_port=port, allowed_hosts=("127.0.0.3",))
+    config = AdsServerSettings(bind_host="127.0.0.1", tcp_port=port, allowed_hosts=("127.0.0.3",))
 
     async def main() -> None:
         async with running(config, image):
@@ -109,7 +130,7 @@ def test_beyond_max_connections_the_newest_is_closed(
     image: ProcessImage, caplog: pytest.LogCaptureFixture
 ) -> None:
     port = free_port()
-    config = AdsServerConfig(tcp_port=port, max_connections=2)
+    config = AdsServerSettings(tcp_port=port, max_connections=2)
 
     async def main() -> None:
         async with running(config, image):
@@ -121,9 +142,18 @@ def test_beyond_max_connections_the_newest_is_closed(
             assert await closed_by_server(third_reader)
             await request(*first, frame(AdsCommand.READ_STATE))  # the others still work
             first[1].close()
-            await asyncio.sleep(0.05)  # a slot frees up when one closes
-            fourth = await asyncio.open_connection("127.0.0.1", port)
-            await request(*fourth, frame(AdsCommand.READ_STATE))
+            # A slot frees up once the server has seen the close: until then a new
+            # connection is refused (closed at once), so try again, bounded.
+            for _ in range(500):
+                fourth = await asyncio.open_connection("127.0.0.1", port)
+                try:
+                    await request(*fourth, frame(AdsCommand.READ_STATE))
+                    break
+                except (asyncio.IncompleteReadError, ConnectionError):
+                    fourth[1].close()
+                    await asyncio.sleep(0.01)
+            else:
+                raise AssertionError("no slot came free after the first connection closed")
             for w in (second[1], third_writer, fourth[1]):
                 w.close()
 
@@ -133,7 +163,7 @@ def test_beyond_max_connections_the_newest_is_closed(
 
 def test_source_net_ids_outside_the_allow_list_get_0x6(image: ProcessImage) -> None:
     port = free_port()
-    config = AdsServerConfig(tcp_port=port, allowed_net_ids=("10.1.1.1.1.1",))
+    config = AdsServerSettings(tcp_port=port, allowed_net_ids=("10.1.1.1.1.1",))
     good = AmsNetId.from_str("10.1.1.1.1.1")
 
     async def main() -> None:
@@ -155,7 +185,7 @@ def test_source_net_ids_outside_the_allow_list_get_0x6(image: ProcessImage) -> N
 
 def test_serve_stops_with_clients_connected(image: ProcessImage) -> None:
     port = free_port()
-    config = AdsServerConfig(tcp_port=port)
+    config = AdsServerSettings(tcp_port=port)
 
     async def main() -> None:
         async with running(config, image):

@@ -11,6 +11,7 @@ The test process attaches the server's image to play the controller (status, sam
 from __future__ import annotations
 
 import ctypes
+import itertools
 import socket
 import struct
 import subprocess
@@ -35,6 +36,7 @@ from shared.ads_contract import (
     SAMPLE_DTYPE,
     STATUS_DTYPE,
     SYMBOLS,
+    TwinState,
     symbol,
 )
 
@@ -86,6 +88,32 @@ def wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0) -> bool:
     return predicate()
 
 
+def drain_notifications(plc: pyads.Connection) -> None:
+    """Return once the server has run two more notifier cycles and everything it sent until
+    then has been delivered: a sentinel on-change notification sees two writes of its own
+    arrive (samples reach the client in order, on one connection). Instead of a sleep before
+    checking that nothing more arrives."""
+    seen: list[int] = []
+
+    @plc.notification(pyads.PLCTYPE_ULINT)
+    def sentinel(handle: int, name: str, timestamp: Any, value: int) -> None:
+        seen.append(value)
+
+    name = "GVL_Twin.nSampleReadIndex"
+    start = plc.read_by_name(name, pyads.PLCTYPE_ULINT)
+    attr = pyads.NotificationAttrib(8, pyads.ADSTRANS_SERVERONCHA, max_delay=0, cycle_time=1)
+    handles = plc.add_device_notification(name, attr, sentinel)
+    assert handles is not None
+    try:
+        assert wait_for(lambda: seen[:1] == [start])
+        for mark in (start + 1, start + 2):
+            plc.write_by_name(name, mark, pyads.PLCTYPE_ULINT)
+            assert wait_for(lambda m=mark: seen[-1:] == [m])  # type: ignore[misc]
+    finally:
+        plc.del_device_notification(*handles)
+        plc.write_by_name(name, start, pyads.PLCTYPE_ULINT)
+
+
 def ads_error(fn: Callable[[], object]) -> int:
     with pytest.raises(pyads.ADSError) as info:
         fn()
@@ -127,10 +155,10 @@ def test_read_write_by_name(plc: pyads.Connection) -> None:
 def test_controller_values_are_read_consistently(
     plc: pyads.Connection, controller: ProcessImage
 ) -> None:
-    publish(controller, nCycle=123, fTtpError=1.5e-6, eState=1, sLastError=b"none")
+    publish(controller, nCycle=123, fTtpError=1.5e-6, eState=TwinState.RUNNING, sLastError=b"none")
     assert plc.read_by_name("GVL_Twin.stStatus.nCycle", pyads.PLCTYPE_ULINT) == 123
     assert plc.read_by_name("GVL_Twin.stStatus.fTtpError") == 1.5e-6
-    assert plc.read_by_name("GVL_Twin.stStatus.eState") == 1
+    assert plc.read_by_name("GVL_Twin.stStatus.eState") == TwinState.RUNNING
     assert plc.read_by_name("GVL_Twin.stStatus.sLastError", pyads.PLCTYPE_STRING) == "none"
 
 
@@ -290,7 +318,7 @@ def test_on_change_notifications_are_delivered_and_stop_when_deleted(
     assert got == [100, 101, 102, 103]
     plc.del_device_notification(*handles)
     plc.write_by_name("GVL_Twin.nHeartbeat", 104, pyads.PLCTYPE_UDINT)
-    time.sleep(0.2)
+    drain_notifications(plc)
     assert got[-1] == 103
 
 
@@ -325,12 +353,17 @@ def test_cyclic_notifications(plc: pyads.Connection) -> None:
         (INDEXGROUP_DATA, symbol("GVL_Twin.nSampleReadIndex").offset), attr, callback
     )
     assert handles is not None
-    time.sleep(0.5)
-    plc.del_device_notification(*handles)
+    try:
+        assert wait_for(lambda: len(stamps) >= 20, timeout_s=10.0)
+    finally:
+        plc.del_device_notification(*handles)
     count = len(stamps)
-    assert 10 <= count <= 60  # 50 expected at 10 ms; the machine is shared and noisy
     assert stamps == sorted(stamps) and stamps[0].tzinfo is not None
-    time.sleep(0.1)
+    # The server stamps each sample when it takes it: about 10 ms apart whatever the client's
+    # load (a late notifier cycle is followed by one on its grid, hence the median).
+    gaps_ms = sorted((b - a).total_seconds() * 1e3 for a, b in itertools.pairwise(stamps))
+    assert 5.0 <= gaps_ms[len(gaps_ms) // 2] <= 50.0
+    drain_notifications(plc)
     assert len(stamps) == count  # deleted: no more samples
 
 

@@ -329,6 +329,21 @@ def run_until(
     return np.concatenate(chunks)
 
 
+def samples_quiet(twin: AdsTwin, cycles: int) -> Callable[[], bool]:
+    """A ``done`` for :func:`run_until`: true once the loop has run ``cycles`` cycles (its
+    ``nCycle``) since the last change of ``nSampleWriteIndex``."""
+    last = [-1, -1]  # sample write index, loop cycle when it was seen
+
+    def quiet() -> bool:
+        written = twin.u64("GVL_Twin.nSampleWriteIndex")
+        cycle = twin.u64("GVL_Twin.stStatus.nCycle")
+        if written != last[0]:
+            last[:] = [written, cycle]
+        return cycle - last[1] >= cycles
+
+    return quiet
+
+
 def test_rt_controller_end_to_end_over_pyads_then_sigterm(
     controller: RtController, damped_machine: Machine, mismatch_plant: PlantSpec
 ) -> None:
@@ -360,8 +375,9 @@ def test_rt_controller_end_to_end_over_pyads_then_sigterm(
         twin.send(short)
         twin.control(ControlCommand.START)
         held = run_until(twin, lambda: twin.state() == TwinState.HOLDING)
-        time.sleep(0.5)  # the stop takes ~0.1 s; its samples end with it
-        held = np.concatenate([held, run_until(twin, lambda: True)])
+        # The stop's samples end with it (~0.1 s): collect until the loop has run 50 cycles
+        # (its own clock) without a new sample.
+        held = np.concatenate([held, run_until(twin, samples_quiet(twin, 50))])
         assert twin.u32("GVL_Twin.stStatus.nFlags") & StatusFlag.UNDERRUN
         assert np.array_equal(held["nCycle"], np.arange(len(held)))
         assert np.all(held["nFlags"][400:] & StatusFlag.HOLD_GENERATED)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pyads
 from numpy.typing import NDArray
+from pyads.structs import SAdsSumRequest, SAdsSymbolEntry
 
 from shared.ads_contract import (
     COMMAND_CAPACITY,
@@ -39,7 +40,12 @@ from shared.ads_contract import (
     SYMBOLS,
     ControlCommand,
 )
-from shared.ads_numbers import AMS_TCP_PORT, PORT_TC3PLC1
+from shared.ads_numbers import (
+    ADSIGRP_SUMUP_READ,
+    ADSIGRP_SYM_INFOBYNAMEEX,
+    AMS_TCP_PORT,
+    PORT_TC3PLC1,
+)
 from shared.errors import ContourTwinError
 
 RING_RECORDS_PER_CALL = 512
@@ -81,6 +87,31 @@ class LinkAddress:
 
 def _bytes_type(n: int) -> Any:
     return ctypes.c_ubyte * n
+
+
+def _symbol_info(conn: pyads.Connection, name: str) -> SAdsSymbolEntry:
+    """0xF009 (symbol info by name): the target's entry for ``name`` (group, offset, size)."""
+    return conn.read_write(ADSIGRP_SYM_INFOBYNAMEEX, 0, SAdsSymbolEntry, name, pyads.PLCTYPE_STRING)
+
+
+def _sum_read_bytes(conn: pyads.Connection, entries: list[tuple[int, int, int]]) -> bytes:
+    """One 0xF080 sum read of ``entries`` ``(index group, index offset, size)``: the raw reply,
+    n x result u32 then the n values at their sizes.
+
+    pyads has no public call for a sum read by (group, offset), only by name
+    (``read_list_by_name``, which asks the target for symbol info or handles first). Its
+    public ``Connection.read_write`` sends one when given index group 0xF080, the entry count
+    as index offset and an array of ``pyads.structs.SAdsSumRequest`` (it sizes the reply from
+    the entries; what ``pyads_ex.adsSumReadBytes`` does): this is the one place that relies on
+    that, so a pyads upgrade is checked here (tests/twin_server/test_e2e_jobs.py runs it).
+    """
+    requests = (SAdsSumRequest * len(entries))()
+    for request, (group, offset, size) in zip(requests, entries, strict=True):
+        request.iGroup, request.iOffset, request.size = group, offset, size
+    raw = conn.read_write(
+        ADSIGRP_SUMUP_READ, len(entries), None, requests, None, check_length=False
+    )
+    return bytes(raw)
 
 
 def set_local_net_id(net_id: str) -> None:
@@ -140,7 +171,7 @@ class ControllerLink:
         resolved = {}
         for sym in SYMBOLS:
             try:
-                info = pyads.pyads_ex.adsGetSymbolInfo(self._conn._port, self._conn._adr, sym.name)
+                info = _symbol_info(self._conn, sym.name)
             except pyads.ADSError as exc:
                 raise ContractMismatchError(
                     f"target has no symbol {sym.name} ({exc})", exc.err_code
@@ -190,12 +221,9 @@ class ControllerLink:
         syms = [self._sym(n) for n in names]
         conn = self._c()
         try:
-            raw = pyads.pyads_ex.adsSumReadBytes(
-                conn._port, conn._adr, [(s.index_group, s.index_offset, s.size) for s in syms]
-            )
+            data = _sum_read_bytes(conn, [(s.index_group, s.index_offset, s.size) for s in syms])
         except pyads.ADSError as exc:
             raise LinkError(f"sum read: {exc}", exc.err_code) from exc
-        data = bytes(raw)
         out = []
         pos = 4 * len(syms)
         for i, s in enumerate(syms):
