@@ -34,9 +34,11 @@ from twin_server.interpolation.schedule import (
     binding_limit,
     erode,
     jerk_filter,
+    jerk_shape,
     limit_curve,
     phase_plane,
     sample_in_time,
+    tangential_jerk_room,
 )
 from twin_server.interpolation.singularity import deviation_rad
 from twin_server.toolpath.nurbs import DualNurbsPath
@@ -47,6 +49,11 @@ IntArray = NDArray[np.int64]
 CRUISE_FRACTION = 0.5
 """Cycles whose scheduled feed is at least this fraction of the programmed feed (after the
 override) count as cruise for :attr:`InterpolationSummary.max_feed_deviation`."""
+
+SHAPED_FILTER_FRACTION = 0.6
+"""Length of the moving average behind the jerk shaping, as a fraction of the plain filter's
+``2 a / (j dt)`` cycles: the shaped profile is jerk-limited already; the average smooths what the
+grid cells' constant accelerations and the shaping's approximations leave."""
 
 _REPAIR_SHRINK = 0.95  # extra factor on each repair, so a repaired spot does not sit on the edge
 
@@ -326,8 +333,11 @@ class _Planner:
         self.limits = limits
         self.options = options
         self.dt_s = dt_s
-        # Moving-average length: 2 a / T <= j for the tip's own limits.
-        self.m = max(1, math.ceil(2.0 * tip_acc / (tip_jerk * dt_s) - 1e-9))
+        # The tangential jerk of the shaped profile (jerk_shape), then a moving average of a
+        # fraction of the plain filter's length, 2 a / T <= j for the tip's own limits.
+        self.shaping_jerk = tangential_jerk_room(grid, limits)
+        m_plain = 2.0 * tip_acc / (tip_jerk * dt_s)
+        self.m = max(1, math.ceil(SHAPED_FILTER_FRACTION * m_plain - 1e-9))
         self.window_s = self.m * dt_s
         chord_m = options.chord_error_max_m * (1.0 - options.limit_margin)
         self.x_base = limit_curve(grid, limits, chord_m, dt_s)
@@ -353,7 +363,9 @@ class _Planner:
         the cap down over the filter's reach at that spot only (docs/interpolation.md).
         """
         g = self.grid
-        x = phase_plane(g, self.limits, self.x_base * self.repair_x, self.repair_a)
+        cap = self.x_base * self.repair_x
+        x = phase_plane(g, self.limits, cap, self.repair_a)
+        x = jerk_shape(g, self.limits, x, cap, self.repair_a, self.shaping_jerk)
         s_k = sample_in_time(g.s, x, self.dt_s, self.options.max_cycles)
         return jerk_filter(s_k, self.m)
 
@@ -514,19 +526,21 @@ def _no_schedule(
     s_m: float,
     length_m: float,
     u: float,
-    binding: str,
+    binding: tuple[str | None, str],
 ) -> InterpolationError:
-    """The error when repair rounds are exhausted: the axis, the place and the limit that binds."""
+    """The error when repair rounds are exhausted: the axis, the place and the limit that binds
+    (for the planned speed over the limit curve, the channel of the term that sets it)."""
+    channel, limit = binding
     what = breach.text() if breach is not None else "the planned speed over the limit curve"
     return InterpolationError(
         f"no schedule within the limits after {rounds} repair rounds: {what} at "
         f"s = {s_m * MM_PER_M:.4f} mm of {length_m * MM_PER_M:.4f} mm (path parameter "
-        f"u = {u:.9g}); the planned speed there is set by {binding}. The feed override "
+        f"u = {u:.9g}); the planned speed there is set by {limit}. The feed override "
         "(feed_override) lowers every speed; the machine's limits are in its machine file",
         s_m=s_m,
         u=u,
-        axis=breach.channel if breach is not None else None,
-        limit=binding,
+        axis=breach.channel if breach is not None else channel,
+        limit=limit,
     )
 
 

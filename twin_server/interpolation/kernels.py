@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 
 @numba.njit(cache=True)
@@ -461,22 +462,63 @@ def phase_plane_into(
     ``x[i+1] = x[i] + 2 h u[i]``.
     """
     n = x_cap.size
+    phase_plane_range_into(
+        x_cap,
+        dq,
+        ddq,
+        curvature,
+        acc_axes,
+        acc_tip,
+        chord_u,
+        chord_k,
+        share,
+        h,
+        0,
+        n - 1,
+        0.0,
+        0.0,
+        controllable,
+        out,
+    )
+
+
+@numba.njit(cache=True)
+def phase_plane_range_into(
+    x_cap: Array,
+    dq: Array,
+    ddq: Array,
+    curvature: Array,
+    acc_axes: Array,
+    acc_tip: float,
+    chord_u: Array,
+    chord_k: Array,
+    share: Array,
+    h: float,
+    lo: int,
+    hi: int,
+    x_lo: float,
+    x_hi: float,
+    controllable: Array,
+    out: Array,
+) -> None:
+    """:func:`phase_plane_into` over the grid points ``lo..hi`` only, from ``x_lo`` at lo to at
+    most ``x_hi`` at hi (instead of rest at both ends); the rest of ``out`` is left as it is.
+    ``controllable[lo]`` below ``x_lo`` means the start cannot be braked in time."""
     width = dq.shape[0] + chord_u.size
     hi0 = np.empty(width)
     hi1 = np.empty(width)
     lo0 = np.empty(width)
     lo1 = np.empty(width)
-    controllable[n - 1] = 0.0
-    for i in range(n - 2, -1, -1):
+    controllable[hi] = x_hi
+    for i in range(hi - 1, lo - 1, -1):
         count = _acceleration_rows(
             i, dq, ddq, curvature, acc_axes, acc_tip, chord_u, chord_k, share[i], hi0, hi1, lo0, lo1
         )
         controllable[i] = _largest_controllable(
             x_cap[i], count, hi0, hi1, lo0, lo1, controllable[i + 1], h
         )
-    controllable[0] = 0.0
-    out[0] = 0.0
-    for i in range(n - 1):
+    out[lo] = x_lo
+    for i in range(lo, hi):
         count = _acceleration_rows(
             i, dq, ddq, curvature, acc_axes, acc_tip, chord_u, chord_k, share[i], hi0, hi1, lo0, lo1
         )
@@ -492,3 +534,169 @@ def phase_plane_into(
         if nxt < 0.0:
             nxt = 0.0
         out[i + 1] = nxt
+
+
+@numba.njit(cache=True)
+def _jerk_step(v: float, a: float, h: float, jerk: float, acc: float) -> tuple[float, float]:
+    """Speed and acceleration after travelling ``h`` from ``(v, a)`` with the acceleration rising
+    at ``jerk`` up to ``acc`` (then constant): one cell of the jerk-limited departure curve."""
+    if a < acc:
+        # Time to reach acc and the distance covered meanwhile.
+        t_a = (acc - a) / jerk
+        d_a = t_a * (v + t_a * (0.5 * a + t_a * jerk / 6.0))
+        if d_a >= h:
+            # Newton on d(t) = v t + a t²/2 + J t³/6 = h (convex, increasing) from the right,
+            # from the smallest of the upper bounds each term alone gives.
+            t = min(t_a, (6.0 * h / jerk) ** (1.0 / 3.0))
+            if v > 0.0:
+                t = min(t, h / v)
+            if a > 0.0:
+                t = min(t, math.sqrt(2.0 * h / a))
+            for _ in range(40):
+                d = t * (v + t * (0.5 * a + t * jerk / 6.0)) - h
+                dd = v + t * (a + 0.5 * jerk * t)
+                if dd <= 0.0:
+                    break
+                step = d / dd
+                t -= step
+                if step < 1e-12 * t:
+                    break
+            return v + t * (a + 0.5 * jerk * t), a + jerk * t
+        v = v + t_a * (a + 0.5 * jerk * t_a)
+        h -= d_a
+    return math.sqrt(v * v + 2.0 * acc * h), acc
+
+
+@numba.njit(cache=True)
+def dip_caps_into(x: Array, jerk: Array, acc: float, h: float, out: Array) -> None:
+    """Squared-speed cap ``out (N,)`` that makes every speed rise of ``x (N,)`` jerk-limited.
+
+    Forward: from each point where ``x`` binds, the speed may rise no faster than with the
+    acceleration growing at ``jerk[i]`` (m/s³) from the profile's own (>= 0) up to ``acc``;
+    backward the same for every fall (the arrival at each local minimum). ``out`` is the
+    minimum of ``x`` and both curves.
+    """
+    n = x.size
+    for i in range(n):
+        out[i] = x[i]
+    for direction in range(2):
+        v = math.sqrt(max(x[0 if direction == 0 else n - 1], 0.0))
+        a = 0.0
+        for k in range(n - 1):
+            i = k if direction == 0 else n - 1 - k
+            j = i + 1 if direction == 0 else i - 1
+            xp = x[j]
+            if xp <= v * v:
+                # Not rising: the profile binds (the departure curve only rises).
+                v = math.sqrt(max(xp, 0.0))
+                a = 0.0
+                continue
+            vn, an = _jerk_step(v, a, h, jerk[i], acc)
+            if xp <= vn * vn:
+                v = math.sqrt(max(xp, 0.0))
+                a = (xp - x[i]) / (2.0 * h)
+                if a < 0.0:
+                    a = 0.0
+                if a > an:
+                    a = an
+            else:
+                v = vn
+                a = an
+                if vn * vn < out[j]:
+                    out[j] = vn * vn
+
+
+@numba.njit(cache=True)
+def parabolic_erosion_into(f: Array, w: float, out: Array) -> None:
+    """``out[p] = min_q f[q] + w (p - q)²`` over the indices of ``f (N,)`` (the lower envelope of
+    parabolas, Felzenszwalb and Huttenlocher's linear-time distance transform)."""
+    n = f.size
+    v = np.empty(n, dtype=np.int64)
+    z = np.empty(n + 1)
+    k = 0
+    v[0] = 0
+    z[0] = -np.inf
+    z[1] = np.inf
+    for q in range(1, n):
+        while True:
+            r = v[k]
+            s = ((f[q] + w * q * q) - (f[r] + w * r * r)) / (2.0 * w * (q - r))
+            if s <= z[k] and k > 0:
+                k -= 1
+                continue
+            break
+        if s <= z[k]:
+            v[0] = q
+            z[0] = -np.inf
+            z[1] = np.inf
+            k = 0
+            continue
+        k += 1
+        v[k] = q
+        z[k] = s
+        z[k + 1] = np.inf
+    k = 0
+    for p in range(n):
+        while z[k + 1] < p:
+            k += 1
+        d = p - v[k]
+        out[p] = f[v[k]] + w * d * d
+
+
+@numba.njit(cache=True)
+def moving_average_into(s_k: Array, m: int, out: Array) -> None:
+    """Moving average of ``m`` samples of ``s_k (K + 1,)`` over rest outside into
+    ``out (K + m,)``, summed on the increments ``(s[k + 1] - s[k + 1 - m]) / m`` in order (the
+    numpy reading: one ``cumsum``), ending exactly on ``s_k[-1]`` and never beyond it."""
+    k1 = s_k.size
+    end = s_k[k1 - 1]
+    acc = 0.0
+    out[0] = 0.0
+    for k in range(k1 + m - 2):
+        i_hi = k + 1
+        if i_hi > k1 - 1:
+            i_hi = k1 - 1
+        i_lo = k + 1 - m
+        if i_lo < 0:
+            i_lo = 0
+        acc += (s_k[i_hi] - s_k[i_lo]) / m
+        out[k + 1] = acc if acc < end else end
+    out[k1 + m - 2] = end
+
+
+@numba.njit(cache=True)
+def ladder_opening_into(
+    x: Array, bend: Array, top: float, h: float, ladder: float, out: Array
+) -> None:
+    """Opening of ``x (N,)`` by parabolas of second derivative ``-top / ladder**k``, point i
+    taking the rung k at or below its own ``bend[i]`` (k = ceil(log(top / bend) / log(ladder)),
+    at least 0), and ``out`` the minimum of ``x`` and that; two :func:`parabolic_erosion_into`
+    per rung in use."""
+    n = x.size
+    rung = np.empty(n, dtype=np.int64)
+    last = 0
+    scale = 1.0 / math.log(ladder)
+    for i in range(n):
+        k = math.ceil(math.log(top / bend[i]) * scale - 1e-12)
+        if k < 0:
+            k = 0
+        rung[i] = k
+        if k > last:
+            last = k
+        out[i] = x[i]
+    used = np.zeros(last + 1, dtype=np.bool_)
+    for i in range(n):
+        used[rung[i]] = True
+    eroded = np.empty(n)
+    opened = np.empty(n)
+    for k in range(last + 1):
+        if not used[k]:
+            continue
+        w = 0.5 * top * h * h / ladder**k
+        parabolic_erosion_into(x, w, eroded)
+        for i in range(n):
+            eroded[i] = -eroded[i]
+        parabolic_erosion_into(eroded, w, opened)
+        for i in range(n):
+            if rung[i] == k and -opened[i] < out[i]:
+                out[i] = -opened[i]

@@ -21,9 +21,13 @@ from shared.axes import N_AXES, Axis
 from shared.kinematics import AcHeadKinematics
 from twin_server.interpolation.arclength import ArcLengthTable
 from twin_server.interpolation.kernels import (
+    dip_caps_into,
     grid_derivatives_into,
+    ladder_opening_into,
+    moving_average_into,
     neighbour_max_inplace,
     phase_plane_into,
+    phase_plane_range_into,
     pose_into,
     sample_into,
     signed_derivatives_into,
@@ -38,6 +42,11 @@ IntArray = NDArray[np.int64]
 N_CHANNELS = 1 + N_AXES
 REFINE_ROTARY_STEP_RAD = 0.02
 """A or C steps larger than this between grid points get resampled (see _refine_rotary)."""
+NARROW_TURN_FRACTION = 0.25
+"""Intervals where the slope of A or C changes by more than this fraction of the step it makes
+(and by more than :data:`NARROW_TURN_MIN_RAD`) get resampled too: a turn narrower than the grid,
+whose peak rate and jerk lie between the points (see _refine_rotary)."""
+NARROW_TURN_MIN_RAD = 1e-4
 _REFINE = 16
 # The limit curve holds each channel's curvature terms at constant speed, |q''| v² <= a_max and
 # |q'''| v³ <= j_max; the tangential acceleration is bounded at the actual speed by the
@@ -49,6 +58,15 @@ _CHORD_MID = (np.arange(TIP_CHORDS) + 0.5) * (0.5 * np.pi / TIP_CHORDS)
 _CHORD_COS = math.cos(0.25 * np.pi / TIP_CHORDS)
 CHORD_U = np.cos(_CHORD_MID) / _CHORD_COS  # chord: CHORD_U |a_t| + CHORD_K kappa v² <= a_max
 CHORD_K = np.sin(_CHORD_MID) / _CHORD_COS
+BEND_LADDER = 2.0
+"""Rungs of the bend bound in :func:`round_peaks`: each point is rounded with the rung at or
+below its own bound (at most this factor stricter than needed)."""
+MAX_WINDOWS = 64
+"""More separate stretches than this are shaped (:func:`round_peaks`) or planned again
+(:func:`jerk_shape`) over the whole path in one pass instead."""
+WINDOWS_MIN_POINTS = 8192
+"""Grids up to this many points are planned again whole (:func:`jerk_shape`: one compiled pass
+costs less than finding the stretches)."""
 # Erosion widths are rounded up to these grid counts (ratio <= 1.25), one minimum filter each.
 _WIDTH_LEVELS = np.unique(
     np.concatenate([np.arange(0, 9), np.round(8 * 1.25 ** np.arange(1, 40))]).astype(np.int64)
@@ -251,8 +269,10 @@ def _refine_rotary(
     """Resample where A or C turn fast between grid points and raise d1..d3 to what is found.
 
     Near the rotary singularity C can turn by a large angle within one grid step, a peak the
-    grid's differences miss. Every interval whose A or C step exceeds ``REFINE_ROTARY_STEP_RAD``
-    (the largest ones, at most ``max(64, N / 16)``) is resampled ``_REFINE`` times finer over
+    grid's differences miss. Every interval whose A or C step exceeds ``REFINE_ROTARY_STEP_RAD``,
+    or whose A or C slope changes within the step by more than :data:`NARROW_TURN_FRACTION` of
+    the step (a turn narrower than the grid, e.g. A through zero beside the C axis), is
+    resampled (the largest steps first, at most ``max(64, N / 16)``) ``_REFINE`` times finer over
     three intervals around it, and the axis derivatives found there raise the grid's at both ends
     of the interval. The resampled axes come from the same :class:`RotaryCommand` as the grid's
     (branch nearest the planned C), without travel checks (the grid and the cycles have one).
@@ -261,7 +281,12 @@ def _refine_rotary(
     # Rotary step per interval from the grid's own derivative rows (d1[4], d1[5]: A, C).
     rate = np.maximum(d1[1 + Axis.A], d1[1 + Axis.C])
     step = np.maximum(rate[:-1], rate[1:]) * h
-    flagged = np.flatnonzero(step > REFINE_ROTARY_STEP_RAD)
+    # Also where the slope of A or C changes by a large part of itself within one step (a
+    # turn narrower than the grid: its peak rate and jerk lie between the points).
+    bend = np.maximum(d2[1 + Axis.A], d2[1 + Axis.C]) * (h * h)
+    bend = np.maximum(bend[:-1], bend[1:])
+    narrow = (bend > NARROW_TURN_FRACTION * step) & (bend > NARROW_TURN_MIN_RAD)
+    flagged = np.flatnonzero((step > REFINE_ROTARY_STEP_RAD) | narrow)
     if flagged.size == 0:
         return
     cap = max(64, n // 16)
@@ -399,44 +424,181 @@ def sample_in_time(s: Array, x: Array, dt_s: float, max_cycles: int) -> Array:
 def jerk_filter(s_k: Array, m: int) -> Array:
     """Moving average of ``m`` samples over positions at rest outside: ``(K + 1,) -> (K + m,)``.
 
-    Computed on the increments, so no long sums lose precision. A profile whose second
+    Computed on the increments, so no long sums lose precision (compiled:
+    :func:`~twin_server.interpolation.kernels.moving_average_into`). A profile whose second
     differences are at most ``a dt²`` leaves with third differences at most ``2 a dt² / m``.
     """
-    k1 = s_k.size
-    k = np.arange(k1 + m - 2)
-    hi = s_k[np.minimum(k + 1, k1 - 1)]
-    lo = s_k[np.maximum(k + 1 - m, 0)]
-    out = np.empty(k1 + m - 1)
-    out[0] = 0.0
-    np.cumsum((hi - lo) / m, out=out[1:])
-    out[-1] = s_k[-1]
-    return np.minimum(out, s_k[-1])
+    out = np.empty(s_k.size + m - 1)
+    moving_average_into(np.ascontiguousarray(s_k, dtype=np.float64), m, out)
+    return out
 
 
 def binding_limit(
     grid: PathGrid, limits: ChannelLimits, chord_error_m: float, dt_s: float, i: int
-) -> str:
-    """The term of :func:`limit_curve` that sets the speed at grid point ``i``, in words."""
+) -> tuple[str | None, str]:
+    """The term of :func:`limit_curve` that sets the speed at grid point ``i``: its channel
+    (``"axis C"``, ``"tool tip"``; ``None`` for the programmed feed and the chord error) and the
+    term in words."""
     names = ("tool tip", "axis X", "axis Y", "axis Z", "axis A", "axis C")
     units = ("m", "m", "m", "m", "rad", "rad")
     feed = float(limits.velocity[0])
-    cands: list[tuple[float, str]] = [(feed, f"the programmed feed {feed * 1e3:.6g} mm/s")]
+    cands: list[tuple[float, str, str | None]] = [
+        (feed, f"the programmed feed {feed * 1e3:.6g} mm/s", None)
+    ]
     for ch in range(N_CHANNELS):
         d1, d2, d3 = grid.d1[ch, i], grid.d2[ch, i], grid.d3[ch, i]
         u = units[ch]
         if ch > 0 and d1 > 0.0:
             v = float(limits.velocity[ch])
-            cands.append((v / d1, f"{names[ch]} velocity {v:.6g} {u}/s"))
+            cands.append((v / d1, f"{names[ch]} velocity {v:.6g} {u}/s", names[ch]))
         if d2 > 0.0:
             a = float(limits.acceleration[ch])
-            cands.append((math.sqrt(a / d2), f"{names[ch]} acceleration {a:.6g} {u}/s²"))
+            cands.append((math.sqrt(a / d2), f"{names[ch]} acceleration {a:.6g} {u}/s²", names[ch]))
         if d3 > 0.0:
             j = float(limits.jerk[ch])
-            cands.append((float(np.cbrt(j / d3)), f"{names[ch]} jerk {j:.6g} {u}/s³"))
+            cands.append((float(np.cbrt(j / d3)), f"{names[ch]} jerk {j:.6g} {u}/s³", names[ch]))
     kappa = float(grid.curvature[i])
     if kappa > 0.0 and 1.0 / kappa > chord_error_m:
         rho = 1.0 / kappa
         v_chord = 2.0 / dt_s * math.sqrt(2.0 * rho * chord_error_m - chord_error_m**2)
-        cands.append((v_chord, f"the chord error {chord_error_m * 1e6:.6g} µm"))
-    v, text = min(cands)
-    return f"{text} (speed there {v * 1e3:.6g} mm/s)"
+        cands.append((v_chord, f"the chord error {chord_error_m * 1e6:.6g} µm", None))
+    v, text, channel = min(cands, key=lambda c: c[0])
+    return channel, f"{text} (speed there {v * 1e3:.6g} mm/s)"
+
+
+def tangential_jerk_room(grid: PathGrid, limits: ChannelLimits) -> Array:
+    """Tangential jerk ``(N,)`` m/s³ that the term ``q' j_t`` of every channel allows,
+    ``min_c j_c / |q'_c|`` (at most the tool tip's own limit), the smallest over each point and
+    its two neighbours: the jerk of the speed shaping (:func:`jerk_shape`)."""
+    with np.errstate(divide="ignore"):
+        room = (limits.jerk[:, None] / grid.d1).min(axis=0)
+    np.minimum(room, float(limits.jerk[0]), out=room)
+    return minimum_filter1d(room, 3, mode="nearest")
+
+
+def round_peaks(x: Array, h: float, bend: Array) -> Array:
+    """The largest profile under ``x (N,)`` whose second derivative in s stays above
+    ``-bend (N,)`` (m/s² per m): a morphological opening of ``x`` by parabolas.
+
+    Only where ``x`` bends more than that (and within the reach of the parabola that rounds
+    the sharpest corner there) is anything computed; see :func:`_opening`.
+    """
+    d2 = x[2:] - 2.0 * x[1:-1] + x[:-2]
+    flagged = np.flatnonzero(d2 < -bend[1:-1] * (h * h)) + 1
+    if flagged.size == 0:
+        return x.copy()
+    n = x.size
+    # A corner between slopes at most 2 max|x'| apart is rounded within 2 max|x'| / bend.
+    slope = float(np.abs(np.diff(x)).max()) / h
+    reach = np.ceil(2.0 * slope / (bend[flagged] * h)).astype(np.int64) + 2
+    windows = _merged_windows(flagged - reach, flagged + reach, n)
+    top = float(bend.max())
+    if windows.shape[0] > MAX_WINDOWS or int((windows[:, 1] - windows[:, 0]).sum()) > n // 2:
+        return _opening(x, h, bend, top)
+    out = x.copy()
+    for lo, hi in windows:
+        out[lo : hi + 1] = _opening(x[lo : hi + 1], h, bend[lo : hi + 1], top)
+    return out
+
+
+def _merged_windows(start: IntArray, end: IntArray, n: int) -> IntArray:
+    """Index ranges ``(k, 2)`` (inclusive ends, clipped to ``0..n-1``, in order) covering the
+    union of ``[start[i], end[i]]``."""
+    order = np.argsort(start, kind="stable")
+    start = np.clip(start[order], 0, n - 1)
+    end = np.maximum.accumulate(np.clip(end[order], 0, n - 1))
+    new = np.concatenate(([True], start[1:] > end[:-1] + 1))
+    first = np.flatnonzero(new)
+    last = np.concatenate((first[1:] - 1, [start.size - 1]))
+    return np.column_stack((start[first], end[last]))
+
+
+def _opening(x: Array, h: float, bend: Array, top: float) -> Array:
+    """:func:`round_peaks` over all of ``x``: an opening by two lower envelopes of parabolas
+    (:func:`~twin_server.interpolation.kernels.parabolic_erosion_into`) per rung of a ladder
+    from ``top`` down, :data:`BEND_LADDER` apart, each point taking the rung at or below its
+    own ``bend`` (where the rung changes, the result may step: the departure curves after it
+    smooth that, the repairs check it). Compiled:
+    :func:`~twin_server.interpolation.kernels.ladder_opening_into`."""
+    out = np.empty(x.size)
+    ladder_opening_into(
+        np.ascontiguousarray(x), np.ascontiguousarray(bend), top, h, BEND_LADDER, out
+    )
+    return out
+
+
+def jerk_shape(
+    grid: PathGrid, limits: ChannelLimits, x: Array, cap: Array, share: Array, jerk: Array
+) -> Array:
+    """The phase-plane profile ``x (N,)`` lowered so that its tangential acceleration changes
+    at most at ``jerk (N,)`` m/s³, then the phase-plane passes again under ``cap (N,)`` and
+    ``share (N,)`` where that changed anything (docs/interpolation.md, "Jerk shaping").
+
+    Every rise and fall (both sides of each speed minimum, rest at the ends included) is capped
+    by the jerk-limited departure curve (:func:`~twin_server.interpolation.kernels.dip_caps_into`),
+    every peak and every entry into a plateau rounded (:func:`round_peaks`, bend ``2 j / v``),
+    and the rises and falls capped once more (the rounding joins parabolas with corners).
+    """
+    acc = float(limits.acceleration[0])
+    shaped = np.empty_like(x)
+    dip_caps_into(x, jerk, acc, grid.h, shaped)
+    # jerk = v da/ds = v x''/2: the bend of x allowed at the speed before rounding.
+    bend = minimum_filter1d(2.0 * jerk / np.maximum(np.sqrt(shaped), 1e-4), 3, mode="nearest")
+    rounded = round_peaks(shaped, grid.h, bend)
+    dip_caps_into(rounded, jerk, acc, grid.h, shaped)
+    np.minimum(shaped, cap, out=shaped)
+    return _replan(grid, limits, x, shaped, share)
+
+
+def _replan(grid: PathGrid, limits: ChannelLimits, x: Array, cap: Array, share: Array) -> Array:
+    """The phase-plane passes under ``cap (N,)`` (at most the feasible profile ``x (N,)``), run
+    only over the stretches where ``cap`` is below ``x``, each widened to the nearest points
+    where ``x`` rests on ``cap`` (or to the path's ends), so the stretches join ``x`` without a
+    jump; the whole path when there are many stretches or a stretch does not join."""
+    n = x.size
+    changed = np.flatnonzero(cap < x * (1.0 - 1e-12))
+    if changed.size == 0:
+        return x
+    if n <= WINDOWS_MIN_POINTS:
+        return phase_plane(grid, limits, cap, share)
+    on_cap = np.flatnonzero(x >= cap * (1.0 - 1e-9))
+    runs = _merged_windows(changed, changed, n)
+    if runs.shape[0] > MAX_WINDOWS:
+        return phase_plane(grid, limits, cap, share)
+    # Widen each run to the last resting point before it and the first after it.
+    left = np.searchsorted(on_cap, runs[:, 0]) - 1
+    right = np.searchsorted(on_cap, runs[:, 1], side="right")
+    lo = np.where(left >= 0, on_cap[np.maximum(left, 0)], 0)
+    hi = np.where(right < on_cap.size, on_cap[np.minimum(right, on_cap.size - 1)], n - 1)
+    windows = _merged_windows(lo, hi, n)
+    if int((windows[:, 1] - windows[:, 0]).sum()) > n // 2:
+        return phase_plane(grid, limits, cap, share)
+    out = x.copy()
+    controllable = np.empty(n)
+    acc_axes = np.ascontiguousarray(limits.acceleration[1:])
+    capc = np.ascontiguousarray(cap)
+    sharec = np.ascontiguousarray(share)
+    for a, b in windows:
+        x_lo = float(x[a]) if a > 0 else 0.0
+        x_hi = float(x[b]) if b < n - 1 else 0.0
+        phase_plane_range_into(
+            capc,
+            grid.dq,
+            grid.ddq,
+            grid.curvature,
+            acc_axes,
+            float(limits.acceleration[0]),
+            CHORD_U,
+            CHORD_K,
+            sharec,
+            grid.h,
+            int(a),
+            int(b),
+            x_lo,
+            x_hi,
+            controllable,
+            out,
+        )
+        if controllable[a] < x_lo * (1.0 - 1e-9) or out[b] < x_hi * (1.0 - 1e-9):
+            return phase_plane(grid, limits, cap, share)
+    return out
