@@ -44,6 +44,11 @@ class _QuietPolls(logging.Filter):
         return True
 
 
+GIL_SWITCH_INTERVAL_S = 0.001
+"""How long a thread holding the GIL runs before a waiting one gets it (CPython's default is
+5 ms): the event loop answering status polls waits behind job, storage and plan threads, and
+each handover it needs can cost a full interval."""
+
 DESCRIPTION = (
     "The twin's REST server and dashboard. Settings come from TWIN_* environment variables or "
     "the TOML file named by TWIN_CONFIG_FILE (README, Configuration); the options below "
@@ -85,6 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"twin-server: {exc}", file=sys.stderr)
         return 2
     configure_logging(settings.log_level)
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     try:
         app = create_app(settings, migrate=args.migrate)
     except ContourTwinError as exc:

@@ -314,7 +314,7 @@ def _dynamics_pattern(ax: _AxisModel, m: int) -> sp.csc_matrix:
     return sp.csc_matrix((v, (r, c)), shape=(6 * m, nv))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _linear_sim(a, b, f, u, d, x0):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     """States ``(m + 1, 3)`` of ``x(k+1) = A x + B u(k) + F d(k)`` from ``x0``."""
     m = u.shape[0]
@@ -329,7 +329,7 @@ def _linear_sim(a, b, f, u, d, x0):  # type: ignore[no-untyped-def]  # pragma: n
     return x
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _friction_sim(a, b, f, kp, kv, kiv_dt, kt, fc, u, tau, x0):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     """The plant's per-cycle friction model (shared/plant.py, no quantisation, no load) with a
     drive torque offset ``tau``: states ``(m + 1, 3)``, the friction torque of each cycle (the
@@ -377,7 +377,7 @@ def _friction_sim(a, b, f, kp, kv, kiv_dt, kt, fc, u, tau, x0):  # type: ignore[
     return x, tf_out, held
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _congruence(pn, m, work, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     """``out = m^T pn m`` for 6x6 ``pn`` (symmetric) and ``m``; ``work`` holds ``pn m``."""
     for i in range(6):
@@ -395,7 +395,7 @@ def _congruence(pn, m, work, out):  # type: ignore[no-untyped-def]  # pragma: no
             out[j, i] = acc
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _pdas_lq(  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     a, b, rw, qp, r, lo, hi, lvl, dval, wterm, target, max_iter, tol_feas, tol_mu, P, s, x, u, mu
 ):

@@ -452,7 +452,7 @@ def _gain_nodes(q: Array, tolerance_rad: float, stride: int) -> NDArray[np.int64
     return np.unique(np.concatenate([fixed, moved, [m - 1]]))
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, nogil=True)
 def _recursion(big, r_pre, l_nodes, nodes, du, a_axes, b_axes, kin, x, x_prev, u_prev, u_r):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     """The per-cycle MPCC recurrence, in place on x, x_prev, u_prev; fills ``u_r``.
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import struct
 from dataclasses import dataclass
 from typing import Any
@@ -87,6 +88,17 @@ class LinkAddress:
 
 def _bytes_type(n: int) -> Any:
     return ctypes.c_ubyte * n
+
+
+@functools.lru_cache(maxsize=64)
+def _bytes_block(n: int) -> Any:
+    """A ctypes structure of ``n`` raw bytes for writes. pyads rebuilds a ctypes *array* value
+    element by element (``plc_data_type(*value)``: one Python int per byte, under the GIL, which
+    made streaming the commands most of a busy server's GIL time); a structure instance of the
+    given type is passed to AdsLib as it is."""
+    return type(
+        f"Bytes{n}", (ctypes.Structure,), {"_pack_": 1, "_fields_": [("b", ctypes.c_ubyte * n)]}
+    )
 
 
 def _symbol_info(conn: pyads.Connection, name: str) -> SAdsSymbolEntry:
@@ -210,9 +222,10 @@ class ControllerLink:
 
     def write_raw(self, name: str, data: bytes, offset: int = 0) -> None:
         sym = self._sym(name)
-        buf = _bytes_type(len(data)).from_buffer_copy(data)
+        block = _bytes_block(len(data))
+        buf = block.from_buffer_copy(data)
         try:
-            self._c().write(sym.index_group, sym.index_offset + offset, buf, _bytes_type(len(data)))
+            self._c().write(sym.index_group, sym.index_offset + offset, buf, block)
         except pyads.ADSError as exc:
             raise LinkError(f"write {name}: {exc}", exc.err_code) from exc
 
