@@ -6,6 +6,7 @@
 # The published ports are bound to the host's loopback; to open the dashboard to the shop
 # network, publish 8000 on an interface (the API token is then what guards it). The ADS port
 # is not published at all: only the twin talks to the controller, over the compose network.
+# Two replicas and four controllers on one PostgreSQL: docker-compose.fleet.yml (docs/fleet.md).
 services:
   postgres:
     image: postgres:16

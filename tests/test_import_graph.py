@@ -15,9 +15,9 @@ that is a module, else to ``p``; relative imports are resolved). Each edge has a
 Importing ``a.b.c`` also runs ``a/__init__`` and ``a/b/__init__``; those implicit parent edges are
 not added (a package re-exporting its submodules would otherwise be a circle with each of them).
 
-The layering rules of issue 14 step 2 (routers -> services -> repositories, one writer of plan
-rows) are checked as well; those not yet true are ``xfail(strict=True)``, so they turn red once
-step 2 makes them true and the marker has to go.
+The layering rules of issue 14 step 2 are checked as well: routers import services, schemas and
+``api.deps`` only; no service module imports ``sqlalchemy.orm.Session`` (one case per module);
+one module (the plan repository) writes plan rows, and only the plan service uses it.
 """
 
 from __future__ import annotations
@@ -225,11 +225,6 @@ def test_no_import_circle() -> None:
     assert not circles, _describe(circles)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="function-local imports still close twin_server.planning.feed <-> builder "
-    "(planning/ is outside this change)",
-)
 def test_no_import_circle_counting_function_local_imports() -> None:
     circles = _circles(_edges(["module", "type", "local"]))
     assert not circles, _describe(circles)
@@ -268,11 +263,6 @@ def _is_service(name: str) -> bool:
     return name.startswith(SERVICE_MODULES)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 14 step 2: routers still import planning, shared, toolpath, repositories and "
-    "api.errors (jobs, models, plans, toolpaths)",
-)
 def test_routers_import_services_and_schemas_only() -> None:
     # api.deps is the wiring (Annotated dependency aliases) that hands the services to endpoints.
     bad = [
@@ -284,20 +274,30 @@ def test_routers_import_services_and_schemas_only() -> None:
     assert not bad, "\n".join(bad)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 14 step 2: services/jobs.py, services/models.py and planning/service.py open "
-    "sqlalchemy.orm.Session themselves",
-)
-def test_services_never_import_a_sqlalchemy_session() -> None:
-    bad = [
-        f"{m.name}: {name} (line {line})"
-        for m in _modules().values()
-        if _is_service(m.name)
-        for name, line in m.imported
+def _service_modules() -> list[str]:
+    """The service modules, read from the tree at collection (a path walk, no parse)."""
+    names = [
+        f"twin_server.services.{p.stem}" for p in (ROOT / "twin_server" / "services").glob("*.py")
+    ]
+    names = [n for n in names if not n.endswith(".__init__")]
+    return sorted([*names, "twin_server.planning.service"])
+
+
+@pytest.mark.parametrize("service", _service_modules())
+def test_services_never_import_a_sqlalchemy_session(service: str) -> None:
+    assert _is_service(service)
+    found = [
+        f"{name} (line {line})"
+        for name, line in _modules()[service].imported
         if name in ("sqlalchemy.orm.Session", "sqlalchemy.orm")
     ]
-    assert not bad, "\n".join(bad)
+    assert not found, f"{service}: " + ", ".join(found)
+
+
+def test_the_session_check_sees_a_session_import() -> None:
+    # Guards the parametrised check against a parse that records no import at all.
+    imported = [name for name, _ in _modules()["twin_server.repositories.plans"].imported]
+    assert "sqlalchemy.orm.Session" in imported
 
 
 PLAN_TABLES = ("PlanRow", "PlanBlockRow")
@@ -322,7 +322,18 @@ def _writes_plan_rows(tree: ast.Module) -> bool:
 
 def test_one_module_writes_plan_rows() -> None:
     writers = sorted(m.name for m in _modules().values() if _writes_plan_rows(m.tree))
-    assert writers == ["twin_server.planning.service"]
+    assert writers == ["twin_server.repositories.plans"]
+
+
+def test_only_the_plan_service_uses_the_plan_repository() -> None:
+    # The repository is the one module that writes plan rows, the plan service its one user
+    # (the app wires it in); others read plans through the service.
+    users = sorted(
+        m.name
+        for m in _modules().values()
+        if any(n == "twin_server.repositories.plans.PlanRepository" for n, _ in m.imported)
+    )
+    assert users == ["twin_server.app", "twin_server.planning.service"]
 
 
 # ---------------------------------------------------------------------------- folded duplicates

@@ -12,25 +12,31 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
-from sqlalchemy import Engine
-from sqlalchemy.orm import Session
+from sqlalchemy.engine import make_url
 
+from shared.errors import ConfigError
 from shared.machine_file import load_machine
 from twin_server.api.errors import install_error_handlers
 from twin_server.api.guard import RequestGuard, allowed_host_names
 from twin_server.api.openapi import install_openapi
 from twin_server.api.routers import dashboard, jobs, machines, models, plans, system, toolpaths
+from twin_server.api.routers.fleet import router as fleet_router
 from twin_server.controller.link import set_local_net_id
 from twin_server.db.engine import check_schema, is_new_sqlite, make_engine, upgrade
-from twin_server.db.models import MachineRow
-from twin_server.history import HistoryWriter, plan_store, sample_store
+from twin_server.fleet import Fleet
+from twin_server.history import HistoryMaintenance, HistoryWriter, plan_store, sample_store
 from twin_server.planning import PlanService, ToolpathLoader
+from twin_server.repositories.machines import MachineRepository
+from twin_server.repositories.models import ModelRepository
+from twin_server.repositories.plans import PlanRepository
 from twin_server.repositories.toolpaths import SqlToolpathRepository
+from twin_server.services.fleet import FleetService
 from twin_server.services.health import HealthService, package_version
 from twin_server.services.jobs import JobService
 from twin_server.services.machines import MachineRegistry
 from twin_server.services.models import ImproveService, ModelService
 from twin_server.settings import TwinSettings, load_settings
+from twin_server.work import ThreadDispatcher, WorkDispatcher
 
 API_PREFIX = "/api/v1"
 log = logging.getLogger(__name__)
@@ -57,16 +63,16 @@ def resolve_api_token(settings: TwinSettings) -> str | None:
     return token
 
 
-def sync_machine_rows(engine: Engine, settings: TwinSettings) -> None:
-    """Insert or update a ``machines`` row for every configured machine (jobs refer to them)."""
-    with Session(engine) as session, session.begin():
-        for cfg in settings.machines:
-            session.merge(
-                MachineRow(
-                    id=cfg.id, name=cfg.id, machine_file=str(cfg.machine_file),
-                    ams_net_id=cfg.ams_net_id, host=cfg.host, tcp_port=cfg.tcp_port,
-                )
-            )  # fmt: skip
+def check_fleet_database(settings: TwinSettings) -> None:
+    """Fleet mode needs PostgreSQL (leases, the work queue and fencing use its clock and row
+    locks); raise :class:`ConfigError` saying so otherwise."""
+    url = settings.effective_database_url
+    if settings.fleet and make_url(url).get_backend_name() != "postgresql":
+        raise ConfigError(
+            f"TWIN_FLEET=true needs a PostgreSQL database (TWIN_DATABASE_URL="
+            f"postgresql+psycopg://...), not {make_url(url).get_backend_name()} ({url}): "
+            "SQLite serves a single server only"
+        )
 
 
 def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -> FastAPI:
@@ -78,13 +84,14 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
     Raises
     ------
     ConfigError
-        A machine file is invalid.
+        A machine file is invalid, or fleet mode without PostgreSQL.
     SchemaError
         The database schema is not at the migrations' head.
     """
     settings = settings if settings is not None else load_settings()
     if settings.local_ams_net_id is not None:
         set_local_net_id(settings.local_ams_net_id)
+    check_fleet_database(settings)
     url = settings.effective_database_url
     if migrate or is_new_sqlite(url):
         # A new SQLite database gets its schema by itself (zero set-up); anything else only
@@ -104,30 +111,48 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
         settings.ads_timeout_ms,
         settings.link_retry_max_s,
     )
-    sync_machine_rows(engine, settings)
+    MachineRepository(engine).sync(settings.machines)
+    # Fleet mode: leases, hand-over and the shared work queue (twin_server/fleet); else None.
+    fleet = Fleet(engine, settings, registry) if settings.fleet else None
+    work: WorkDispatcher = fleet.work if fleet is not None else ThreadDispatcher()
     toolpath_repo = SqlToolpathRepository(engine, settings.max_stored_toolpaths)
+    model_repo = ModelRepository(engine)
     plan_service = PlanService(
-        engine, registry, ToolpathLoader(toolpath_repo), plan_store(engine),
+        PlanRepository(engine, plan_store(engine)), model_repo, registry,
+        ToolpathLoader(toolpath_repo), dispatcher=work,
         max_cycles=settings.max_interpolation_cycles,
     )  # fmt: skip
     writer = HistoryWriter(sample_store(engine), settings.max_pending_cycles)
+    history_maintenance = HistoryMaintenance(engine, settings.history_retention_days)
     job_service = JobService(
         engine, registry, plan_service, sample_store(engine), writer,
         watchdog_s=settings.watchdog_s, ads_timeout_ms=settings.ads_timeout_ms,
         flush_s=settings.history_flush_s, retry_max_s=settings.storage_retry_max_s,
         final_state_wait_s=settings.final_state_wait_s,
         shutdown_flush_s=settings.shutdown_flush_s,
+        ownership=fleet.keeper if fleet is not None else None,
     )  # fmt: skip
+    if fleet is not None:
+        fleet.bind(job_service)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
-        registry.start()
+        history_maintenance.start()  # today's partitions before the first sample
+        if fleet is None:
+            registry.start()
         job_service.start()
+        if fleet is not None:
+            fleet.start()  # acquires machines, recovers each, then polls it
         try:
             yield
         finally:
+            if fleet is not None:
+                fleet.stop_intake()
             job_service.stop()
+            if fleet is not None:
+                fleet.stop()  # releases the leases once the jobs have stopped
             registry.stop()
+            history_maintenance.stop()
             engine.dispose()
 
     app = FastAPI(
@@ -146,10 +171,17 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
     app.state.plans = plan_service
     app.state.jobs = job_service
     app.state.history_writer = writer
+    app.state.work = work
+    app.state.fleet = FleetService(
+        registry, settings.replica_id, settings.workers, ttl_s=settings.lease_ttl_s,
+        leases=fleet.leases if fleet is not None else None,
+        replicas=fleet.replicas if fleet is not None else None,
+    )  # fmt: skip
+    app.state.history_maintenance = history_maintenance
     app.state.api_token = resolve_api_token(settings)
     # Model versions: the promoted one of each machine is what its new plans use from now on.
     app.state.models = ModelService(
-        engine, registry, plan_service, job_service, sample_store(engine)
+        model_repo, registry, plan_service, job_service, sample_store(engine)
     )
     app.state.models.load_promoted()
     app.state.improve = ImproveService(app.state.models)
@@ -166,5 +198,6 @@ def create_app(settings: TwinSettings | None = None, *, migrate: bool = False) -
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(models.router, prefix=API_PREFIX)
     app.include_router(system.router, prefix=API_PREFIX)
+    app.include_router(fleet_router, prefix=API_PREFIX)
     app.include_router(dashboard.router)  # the web dashboard at / (twin_server/dashboard)
     return app

@@ -10,10 +10,19 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import socket
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+)
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -23,6 +32,7 @@ from pydantic_settings import (
 
 from shared.errors import ConfigError
 from shared.resources import default_machine_file, shipped_file
+from shared.settings_errors import format_settings_errors
 
 DEFAULT_MACHINE_FILE = default_machine_file()
 DATA_DIR = Path("var")
@@ -31,6 +41,14 @@ NET_ID_PATTERN = r"^\d{1,3}(\.\d{1,3}){5}$"
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 """Machine ids and every id the API hands out (toolpaths, plans, jobs are 32 hex digits)."""
 ORIGIN_PATTERN = r"^https?://[^/\s]+$"
+REPLICA_ID_PATTERN = r"^[A-Za-z0-9._-]{1,64}$"
+
+
+def default_replica_id() -> str:
+    """``<hostname>-<pid>``, cut to the 64 characters a replica id may have."""
+    host = "".join(c if c.isalnum() or c in "._-" else "-" for c in socket.gethostname())
+    pid = f"-{os.getpid()}"
+    return (host or "replica")[: 64 - len(pid)] + pid
 
 
 class MachineConfig(BaseModel):
@@ -75,6 +93,10 @@ class TwinSettings(BaseSettings):
         How often buffered samples are written to the database.
     max_pending_cycles : int
         Samples buffered while the database is unavailable before a job fails cleanly.
+    history_retention_days : float or None
+        Keep the samples of jobs created this many days ago or later (cut at a UTC day
+        boundary, never before an unfinished job); older ones are removed (whole day partitions
+        on PostgreSQL, bounded batches on SQLite) and their jobs say so. None: keep forever.
     max_sample_query_cycles : int
         Largest cycle range one samples request returns.
     max_upload_bytes : int
@@ -110,6 +132,22 @@ class TwinSettings(BaseSettings):
         state-changing requests; any other ``Origin`` gets 403 (cross-site requests).
     retry_after_s : int
         ``Retry-After`` of a 503 while the database is unavailable, s.
+    fleet : bool
+        Run as one replica of a fleet sharing a PostgreSQL database (docs/fleet.md): machines
+        are owned through leases, jobs handed over, CPU work queued in the database. False: the
+        single server.
+    replica_id : str
+        This replica's name in the fleet (1-64 characters ``[A-Za-z0-9._-]``), by default
+        ``<hostname>-<pid>``.
+    lease_ttl_s : float
+        How long a machine's lease lasts without renewal: a dead replica's machines are taken
+        over after this.
+    lease_renew_s : float
+        How often a replica renews its leases and heartbeat (less than half ``lease_ttl_s``).
+    workers : int
+        CPU work items (plans, ...) this replica runs at once.
+    work_max_attempts : int
+        Claims of one work item before it fails (a replica died with it each time).
     """
 
     model_config = SettingsConfigDict(env_prefix="TWIN_", frozen=True, extra="forbid")
@@ -127,6 +165,7 @@ class TwinSettings(BaseSettings):
     watchdog_s: Annotated[float, Field(gt=0, le=60)] = 1.0
     history_flush_s: Annotated[float, Field(gt=0, le=10)] = 0.2
     max_pending_cycles: Annotated[int, Field(gt=0)] = 2_000_000
+    history_retention_days: Annotated[float, Field(gt=0)] | None = None
     max_sample_query_cycles: Annotated[int, Field(gt=0)] = 500_000
     max_upload_bytes: Annotated[int, Field(gt=0)] = 4 * 1024 * 1024
     max_stored_toolpaths: Annotated[int, Field(gt=0)] = 1000
@@ -148,6 +187,15 @@ class TwinSettings(BaseSettings):
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     access_log: bool = True
     link_retry_max_s: Annotated[float, Field(gt=0, le=600)] = 5.0
+    # Fleet: replicas on one PostgreSQL database (docs/fleet.md, docs/fleet-core.md).
+    fleet: bool = False
+    replica_id: Annotated[str, Field(pattern=REPLICA_ID_PATTERN)] = Field(
+        default_factory=default_replica_id
+    )
+    lease_ttl_s: Annotated[float, Field(ge=0.2, le=600)] = 3.0
+    lease_renew_s: Annotated[float, Field(ge=0.05, le=300)] = 1.0
+    workers: Annotated[int, Field(ge=1, le=256)] = 2
+    work_max_attempts: Annotated[int, Field(ge=1, le=100)] = 3
 
     @field_validator("machine_file")
     @classmethod
@@ -156,6 +204,17 @@ class TwinSettings(BaseSettings):
             return shipped_file("machines", value)
         except ConfigError as exc:
             raise ValueError(str(exc)) from None
+
+    @field_validator("lease_renew_s")
+    @classmethod
+    def _renew_within_ttl(cls, value: float, info: ValidationInfo) -> float:
+        ttl = info.data.get("lease_ttl_s")
+        if ttl is not None and not value < ttl / 2:
+            raise ValueError(
+                f"must be less than half of lease_ttl_s ({ttl} s), so that one late renewal "
+                "does not lose the leases"
+            )
+        return value
 
     @classmethod
     def settings_customise_sources(
@@ -212,25 +271,9 @@ def load_settings(**overrides: Any) -> TwinSettings:
 
 def _settings_errors(exc: ValidationError, overridden: set[str]) -> str:
     """One line per error, naming where the bad value came from."""
-    config_file = os.environ.get("TWIN_CONFIG_FILE")
-    lines = []
-    for err in exc.errors():
-        loc = [str(p) for p in err["loc"]]
-        field = loc[0] if loc else ""
-        rest = "".join(f"[{p}]" if p.isdigit() else f".{p}" for p in loc[1:])
-        env = f"TWIN_{field.upper()}"
-        if field in overridden:
-            where = f"--{field.replace('_', '-')}"
-        elif env in os.environ:
-            where = f"{env}{rest}"
-        elif config_file:
-            where = f"{config_file}: key {field}{rest}"
-        else:
-            where = f"{field}{rest}"
-        message = err["msg"].removeprefix("Value error, ")
-        if err["type"] == "extra_forbidden":
-            message = "unknown setting"
-            if config_file and env not in os.environ:
-                where = f"{config_file}: key {field}"
-        lines.append(f"{where}: {message}")
-    return "invalid settings: " + "; ".join(lines)
+    return format_settings_errors(
+        exc,
+        env_prefix="TWIN_",
+        overridden=overridden,
+        config_file=os.environ.get("TWIN_CONFIG_FILE"),
+    )

@@ -7,13 +7,16 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from shared.axes import Axis
 from shared.errors import ContourTwinError
 from twin_server.api.deps import field_names
-from twin_server.api.routers.jobs import TRACE_UNITS
+from twin_server.api.schemas import TRACE_UNITS, TraceBody
 from twin_server.app import create_app
+from twin_server.services.jobs import JobTrace, TracePoints
 from twin_server.settings import load_settings
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -54,6 +57,8 @@ def test_plan_in_background_with_predictions(client: TestClient) -> None:
         assert time.monotonic() < deadline
         time.sleep(0.1)
     assert plan["state"] == "done", plan["error"]
+    # The typed body answers the document the plan service keeps, member for member.
+    assert plan == client.app.state.plans.get(plan_id)  # type: ignore[attr-defined]
     assert plan["progress_pct"] == 100.0 and plan["cycles_done"] == plan["cycles_total"] > 1000
     res = plan["result"]
     none, mpcc = res["predicted"]["none"], res["predicted"]["mpcc"]
@@ -174,6 +179,8 @@ def test_trace_of_a_job_without_samples_is_empty(client: TestClient) -> None:
         assert time.monotonic() < deadline, job
         time.sleep(0.1)
     assert job["state"] == "failed" and job["plan_id"] is not None  # no controller: no samples
+    assert job == client.app.state.jobs.get(job_id)  # type: ignore[attr-defined]
+    assert client.get("/api/v1/jobs").json() == [job]
     r = client.get(f"/api/v1/jobs/{job_id}/trace", params={"max_points": 2})
     assert r.status_code == 200, r.text
     assert r.json() == {
@@ -186,3 +193,28 @@ def test_trace_of_a_job_without_samples_is_empty(client: TestClient) -> None:
         "every": 1,
     }
     assert client.get("/api/v1/jobs/nope/trace").status_code == 404
+
+
+def test_trace_body_converts_and_rounds_at_the_edge() -> None:
+    m = 3
+    rng = np.random.default_rng(14)
+    axes = rng.normal(0.0, 0.1, (4, m, 5))
+    points = TracePoints(
+        samples=7, every=3, cycle=np.array([0, 3, 6]), t_s=np.array([0.0, 0.006, 0.012]),
+        tip_ref_m=rng.normal(0, 0.1, (m, 3)), tip_act_m=rng.normal(0, 0.1, (m, 3)),
+        tip_foot_m=rng.normal(0, 0.1, (m, 3)), ttp_contour_m=np.array([1.23456e-6, 2e-6, 0.0]),
+        tori_contour_rad=np.array([1.234567e-4, 0.0, 1e-3]),
+        command=axes[0], precomp=axes[1], applied=axes[2], actual=axes[3],
+    )  # fmt: skip
+    job = {"plan_id": "p1", "state": "done", "cycles_planned": 9}
+    doc = TraceBody.of("j1", JobTrace(job, points)).model_dump(mode="json", exclude_unset=True)
+    assert doc["count"] == 3 and doc["every"] == 3 and doc["samples"] == 7
+    assert doc["units"] == TRACE_UNITS and doc["cycle"] == [0, 3, 6]
+    assert doc["ttp_contour_um"] == [1.235, 2.0, 0.0]  # µm, 3 decimals
+    assert doc["tori_contour_mrad"] == [0.12346, 0.0, 1.0]  # mrad, 5 decimals
+    assert doc["tip_ref_mm"][1] == np.round(points.tip_ref_m[:, 1] * 1e3, 6).tolist()
+    x, a = doc["axes"][Axis.X], doc["axes"][Axis.A]
+    assert (x["name"], x["unit"], a["name"], a["unit"]) == ("X", "mm", "A", "deg")
+    assert x["applied"] == np.round(axes[2][:, Axis.X] * 1e3, 6).tolist()
+    assert a["actual"] == np.round(np.degrees(axes[3][:, Axis.A]), 7).tolist()
+    assert list(x) == ["name", "unit", "command", "precomp", "applied", "actual"]

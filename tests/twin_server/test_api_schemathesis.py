@@ -4,7 +4,8 @@ stateful), every check, bounded by examples per operation, stateful steps and a 
 The run must find no server error, no conformance failure and no other check failure. The one
 allowance: operations whose bodies or queries carry rules JSON Schema cannot state (the NURBS
 rules of an upload, "either job ids or a time range", ``to >= from``) may answer schema-valid
-data with 400/422 (check ``positive_data_acceptance``), each listed with its rule below.
+data with 400/422 (check ``positive_data_acceptance``), each listed with its rule below; like
+any operation they may also answer 409 when valid data meets a resource's state.
 """
 
 from __future__ import annotations
@@ -53,7 +54,12 @@ def config() -> SchemathesisConfig:
         {
             "include-method": method,
             "include-path": path,
-            "checks": {"positive_data_acceptance": {"expected-statuses": ["2xx", 404, 400, 422]}},
+            # 409 as in schemathesis' own default: valid data meeting a resource's state (a plan
+            # not done yet, a busy machine, a job already final); typed response bodies let the
+            # stateful phase reach such states with real ids.
+            "checks": {
+                "positive_data_acceptance": {"expected-statuses": ["2xx", 404, 409, 400, 422]}
+            },
         }
         for method, path in CROSS_FIELD_RULES
     ]

@@ -18,6 +18,7 @@ import struct
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,7 @@ CHROMIUM_ARGS = [
     "--disable-sync",
 ]
 S_CURVE = ROOT / "twin_server" / "toolpath" / "standard" / "s-curve.json"
+MACHINE = ROOT / "machines" / "well_damped_ac_head.toml"
 MALFORMED_GCODE = "G90 G21\nG01 X0 Y0 Z0 A0 C0 F3000\nG01 X10 Y0 Z0\nG01 X20 Y#1 Z0\nM30\n"
 MALFORMED_LINE = 4
 HIGH_K_CE = 3.0
@@ -115,6 +117,37 @@ def test_missing_vendor_file_is_a_404_naming_the_install_script(tmp_path: Path) 
         assert "scripts/build-dashboard" in r.json()["detail"]
     text = (dashboard.STATIC_DIR / "app.js").read_text(encoding="utf-8")
     assert "./scripts/build-dashboard" in text  # what the page says without the libraries
+
+
+def test_fleet_endpoint_in_single_mode_is_the_one_replica_owning_every_machine(
+    tmp_path: Path,
+) -> None:
+    """What the fleet view reads, without processes: the server as its one replica."""
+    machines = [
+        {"id": f"m{i}", "ams_net_id": f"127.0.0.9.1.{i}", "host": "127.0.0.9", "tcp_port": 9}
+        for i in (1, 2)
+    ]
+    settings = load_settings(
+        database_path=tmp_path / "t.sqlite", machines=machines, replica_id="solo-1", workers=3
+    )
+    with TestClient(create_app(settings, migrate=True)) as client:
+        doc = client.get("/api/v1/fleet").json()
+    assert doc["mode"] == "single" and doc["replica_id"] == "solo-1"
+    assert doc["replicas"] == [
+        {
+            "id": "solo-1",
+            "alive": True,
+            "heartbeat_age_ms": 0.0,
+            "workers": 3,
+            "workers_busy": 0,
+            "machines_owned": 2,
+        }
+    ]
+    assert [m["machine_id"] for m in doc["machines"]] == ["m1", "m2"]
+    for m in doc["machines"]:
+        # No controller answers at 127.0.0.9:9: owned, but no state and the link down.
+        assert m["owner_replica"] == "solo-1" and m["lease_expires_in_ms"] is None, m
+        assert m["link_ok"] is False and m["state"] is None and m["job_id"] is None, m
 
 
 # ---------------------------------------------------------------------------- real processes
@@ -729,6 +762,53 @@ def test_machine_and_compare_charts_export_png(stack: Stack, page: Page) -> None
     page.assert_clean()
 
 
+# ---------------------------------------------------------------------------- fleet view
+FLEET_ROWS_JS = """() => ({
+    machines: [...document.querySelectorAll('#fleet-machines tbody tr')].map(tr => ({
+        id: tr.dataset.machine, owner: tr.querySelector('.owner').textContent,
+        state: tr.querySelector('.state').textContent,
+        link: tr.querySelector('.badge').textContent})),
+    replicas: [...document.querySelectorAll('#fleet-replicas tbody tr')].map(tr => ({
+        id: tr.dataset.replica, alive: tr.querySelector('.badge').textContent})),
+    served: document.getElementById('fleet-replica').textContent,
+    polls: window.contourTwin.stats.fleet || 0,
+    nodes: document.getElementsByTagName('*').length,
+    t: performance.now()})"""
+
+
+def _fleet_rows(page: Page) -> dict[str, Any]:
+    rows: dict[str, Any] = page.page.evaluate(FLEET_ROWS_JS)
+    return rows
+
+
+@pytest.mark.e2e
+def test_fleet_view_shows_the_single_server_owning_every_machine(stack: Stack, page: Page) -> None:
+    """Single mode: the server is the fleet's one replica and owns m1; 10 Hz, no DOM growth."""
+    doc = stack.api.get("/fleet").json()
+    assert doc["mode"] == "single" and [m["machine_id"] for m in doc["machines"]] == ["m1"]
+    me = doc["replica_id"]
+    page.open("#/fleet")
+    page.page.wait_for_function(
+        "() => document.querySelector('#fleet-machines tr[data-machine=m1] .badge')"
+        "?.textContent === 'live'",
+        timeout=10_000,
+    )
+    first = _fleet_rows(page)
+    page.page.wait_for_timeout(RATE_WINDOW_S * 1000)
+    last = _fleet_rows(page)
+    rate = (last["polls"] - first["polls"]) / ((last["t"] - first["t"]) / 1000)
+    print(f"\nfleet view: {rate:.1f} updates/s; {last['machines']}; {last['replicas']}")
+    page.shot("fleet-single")
+    assert rate >= MIN_STATUS_PER_S, f"{rate:.1f} fleet updates per second"
+    assert last["nodes"] == first["nodes"], "the fleet view grows its DOM while polling"
+    assert last["served"] == me
+    (m1,) = last["machines"]
+    assert m1["id"] == "m1" and m1["owner"] == me and m1["link"] == "live"
+    assert m1["state"] == stack.api.get("/machines/m1/status").json()["status"]["state"]
+    assert last["replicas"] == [{"id": me, "alive": "alive"}]
+    page.assert_clean()
+
+
 @pytest.mark.e2e
 def test_link_turns_stale_when_the_controller_stops(stack: Stack, page: Page) -> None:
     """Last: it stops the module's rt-controller."""
@@ -742,3 +822,129 @@ def test_link_turns_stale_when_the_controller_stops(stack: Stack, page: Page) ->
     assert "STALE" in page.page.locator("#m-link").inner_text()
     page.shot("machine-stale")
     page.assert_clean()
+
+
+@dataclass
+class FleetStack:
+    """Two replicas (fleet mode, one PostgreSQL database) and two controllers."""
+
+    replicas: dict[str, Child]
+    origins: dict[str, str]
+    machines: list[str]
+
+
+def _start_rt(tmp: Path, bind: str) -> tuple[Child, dict[str, Any]]:
+    port = free_port(bind)
+    argv = [sys.executable, "-m", "rt_controller.main", "--machine", str(MACHINE)]
+    argv += ["--plant", str(ROOT / "plants" / "mismatch.toml"), "--bind", bind, "--port", str(port)]
+    env = dict(os.environ, RT_SCHED_PRIORITY="0", RT_SPIN_US="0", RT_PIN_CPU="false")
+    child = Child("rt-controller", argv, env, tmp / f"rt-{bind}.log")
+    config = {"machine_file": str(MACHINE), "ams_net_id": f"{bind}.1.1", "host": bind}
+    return child, {**config, "tcp_port": port}
+
+
+@pytest.fixture()
+def fleet_stack(tmp_path: Path, postgres_url: str) -> Iterator[FleetStack]:
+    _require_browser()
+    from conftest import fresh_postgres_database
+
+    url = fresh_postgres_database(postgres_url)
+    children: list[Child] = []
+    try:
+        machines = []
+        for i, bind in enumerate(("127.0.0.2", "127.0.0.3")):
+            child, config = _start_rt(tmp_path, bind)
+            children.append(child)
+            machines.append({"id": f"f{i + 1}", **config})
+        for child in children:
+            child.wait_ready("rt-controller ready", 60)
+        replicas, origins = {}, {}
+        for name in ("replica-a", "replica-b"):
+            port = free_port()
+            env = {k: v for k, v in os.environ.items() if not k.startswith("TWIN_")}
+            env.update(
+                TWIN_FLEET="true", TWIN_REPLICA_ID=name, TWIN_DATABASE_URL=url,
+                TWIN_MACHINES=json.dumps(machines),
+            )  # fmt: skip
+            argv = [sys.executable, "-m", "twin_server.main", "--port", str(port)]
+            # The first replica migrates; the second starts on the migrated schema.
+            argv += ["--migrate"] if name == "replica-a" else []
+            twin = Child(name, argv, env, tmp_path / f"{name}.log")
+            children.append(twin)
+            twin.wait_ready("twin-server ready", 60)
+            replicas[name] = twin
+            origins[name] = f"http://127.0.0.1:{port}"
+        yield FleetStack(replicas, origins, [m["id"] for m in machines])
+    finally:
+        for child in reversed(children):
+            child.stop()  # SIGTERM to its PID, SIGKILL after 15 s
+
+
+@pytest.mark.e2e
+def test_fleet_view_shows_owners_and_the_takeover_after_a_replica_dies(
+    fleet_stack: FleetStack, browser: Any
+) -> None:
+    """Two replicas: the page on either one shows every machine with the owner the database
+    has; after one replica is killed, the other's page shows it dead and its machines taken."""
+    deadline = time.monotonic() + 60
+    contexts = []
+    try:
+        pages = {}
+        for name, origin in fleet_stack.origins.items():
+            context = browser.new_context(viewport={"width": 1300, "height": 800})
+            contexts.append(context)
+            pages[name] = Page(context.new_page(), origin)
+            pages[name].open("#/fleet")
+        # The owners settle once both replicas have shared the machines out: then each page
+        # shows what the database says, read just before.
+        while True:
+            owner_of = {
+                m["machine_id"]: m["owner_replica"]
+                for m in httpx.get(
+                    f"{fleet_stack.origins['replica-b']}/api/v1/fleet", timeout=10
+                ).json()["machines"]
+            }
+            rows = {n: _fleet_rows(p) for n, p in pages.items()}
+            shown = [{m["id"]: m["owner"] for m in r["machines"]} for r in rows.values()]
+            if all(s == owner_of for s in shown):
+                break
+            assert time.monotonic() < deadline, f"pages {shown}, database {owner_of}"
+            time.sleep(0.2)
+        print(f"\nowners {owner_of}; pages {rows}")
+        for name, r in rows.items():
+            assert [m["id"] for m in r["machines"]] == fleet_stack.machines, name
+            assert r["served"] == name
+            assert all(m["link"] == "live" for m in r["machines"]), (name, r["machines"])
+            assert {x["id"]: x["alive"] for x in r["replicas"]} == {
+                "replica-a": "alive",
+                "replica-b": "alive",
+            }
+        pages["replica-b"].shot("fleet-two-replicas")
+        for p in pages.values():
+            p.assert_clean()  # before one of the servers is killed under its page
+
+        # Kill the owner of the first machine; the other replica's page must show the takeover.
+        dead = str(owner_of[fleet_stack.machines[0]])
+        alive = next(n for n in fleet_stack.replicas if n != dead)
+        watcher = pages[alive]
+        victim = fleet_stack.replicas[dead]
+        victim.proc.kill()  # a crash: its leases run out instead of being released
+        victim.proc.wait()
+        watcher.page.wait_for_function(
+            """([dead, alive]) => {
+                const row = document.querySelector(`#fleet-replicas tr[data-replica="${dead}"]`);
+                const owners = [...document.querySelectorAll('#fleet-machines tbody .owner')];
+                // dead, or already pruned from the replicas table
+                return (!row || row.querySelector('.badge').textContent === 'dead')
+                    && owners.length > 0 && owners.every(o => o.textContent === alive);
+            }""",
+            arg=[dead, alive],
+            timeout=30_000,
+        )
+        after = _fleet_rows(watcher)
+        print(f"{dead} killed: {after['machines']}; {after['replicas']}")
+        watcher.shot("fleet-takeover")
+        watcher.assert_clean()
+    finally:
+        for context in contexts:
+            context.close()

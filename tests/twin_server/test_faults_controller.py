@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from fault_stack import TERMINAL, FaultStack, poll
 
+from shared.ads_contract import SYM_CMD_READ_INDEX, SYM_CMD_WRITE_INDEX, StatusFlag, TwinState
 from twin_server.controller.link import ControllerLink, LinkAddress
 
 pytestmark = pytest.mark.e2e
@@ -34,9 +35,13 @@ def test_twin_killed_mid_job_then_the_next_job_runs(stack: FaultStack) -> None:
     stack.kill_twin()
     # The controller's watchdog holds the axes; the records the twin had queued stay behind.
     with ControllerLink(LinkAddress("127.0.0.1.1.1", "127.0.0.1", stack.rt_port)) as link:
-        status = poll("watchdog hold", lambda: (s := link.read_status())["eState"] == 2 and s, 10)
-        assert int(status["nFlags"]) & 2  # WATCHDOG
-        queued = link.read_u64("GVL_Twin.nCmdWriteIndex") - link.read_u64("GVL_Twin.nCmdReadIndex")
+        status = poll(
+            "watchdog hold",
+            lambda: (s := link.read_status())["eState"] == TwinState.HOLDING and s,
+            10,
+        )
+        assert int(status["nFlags"]) & StatusFlag.WATCHDOG
+        queued = link.read_u64(SYM_CMD_WRITE_INDEX) - link.read_u64(SYM_CMD_READ_INDEX)
         assert queued > 0  # what used to refuse every later job
     stack.start_twin()
     with stack.client() as client:

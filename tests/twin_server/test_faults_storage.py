@@ -16,6 +16,7 @@ from shared.ads_contract import SAMPLE_DTYPE
 from twin_server.db.engine import make_engine, upgrade
 from twin_server.db.models import JobRow, MachineRow, ToolpathRow
 from twin_server.history import HistoryWriter, block_gaps, sample_store
+from twin_server.repositories.jobs import JobRepository
 from twin_server.services.jobs import JobRowWriter
 
 
@@ -51,16 +52,16 @@ class Outage:
 
     def __init__(self, monkeypatch: pytest.MonkeyPatch, store: Any) -> None:
         self.down = True
-        original = store.append_grouped
+        original = store.append_rows  # every insert of the store goes through it
 
-        def append_grouped(blocks: Any) -> None:
+        def append_rows(blocks: Any) -> None:
             if self.down:
                 raise sa.exc.OperationalError(
                     "INSERT", {}, Exception("server closed the connection")
                 )
             original(blocks)
 
-        monkeypatch.setattr(store, "append_grouped", append_grouped)
+        monkeypatch.setattr(store, "append_rows", append_rows)
 
 
 def test_a_retried_batch_is_not_stored_twice(engine: Engine) -> None:
@@ -90,7 +91,7 @@ def test_samples_stay_queued_through_an_outage(
 
 
 def test_a_final_state_waits_for_its_samples(engine: Engine) -> None:
-    rows = JobRowWriter(engine)
+    rows = JobRowWriter(JobRepository(engine))
     rows.put("j1", {"progress_pct": 40.0})
     rows.put("j1", {"state": "done", "progress_pct": 100.0}, final=True)
     rows.put("j2", {"progress_pct": 10.0})

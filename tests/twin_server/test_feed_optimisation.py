@@ -14,7 +14,7 @@ from shared.machine_file import load_plant
 from twin_server.identification.estimation import RunData, identify
 from twin_server.identification.friction import compensate_with_friction
 from twin_server.interpolation import Interpolation, interpolate
-from twin_server.planning.builder import CompensatedRun, compensate_interpolation
+from twin_server.planning.compensate import CompensatedRun, compensate_interpolation
 from twin_server.planning.feed import (
     FeedOptimisationError,
     _ramped,

@@ -4,7 +4,7 @@ within the database's integer), the size-limited upload reader and the write-acc
 from __future__ import annotations
 
 import hmac
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
@@ -14,21 +14,29 @@ from starlette.types import Message
 
 from shared.errors import ContourTwinError
 from shared.machine import Machine
-from twin_server.planning import PlanService
-from twin_server.repositories.toolpaths import ToolpathRepository
-from twin_server.services.errors import (
-    FieldError,
+from shared.units import DEG_PER_RAD, M_PER_MM, MM_PER_M, RAD_PER_DEG
+from twin_server.api.errors import (
     PayloadTooLargeError,
     UnauthorizedError,
     UnsupportedMediaTypeError,
 )
+from twin_server.planning import PlanService
+from twin_server.repositories.toolpaths import ToolpathRepository
+from twin_server.services.errors import FieldError
+from twin_server.services.fleet import FleetService
 from twin_server.services.health import HealthService
 from twin_server.services.jobs import JobService
 from twin_server.services.machines import MachineRegistry
 from twin_server.services.models import ImproveService, ModelService
 from twin_server.services.toolpaths import ToolpathService
 from twin_server.settings import ID_PATTERN, TwinSettings
-from twin_server.toolpath.nurbs import ToolpathError
+from twin_server.toolpath.errors import ToolpathError
+from twin_server.toolpath.fit import (
+    DEFAULT_CHORD_DEVIATION_M,
+    DEFAULT_ORIENTATION_TOLERANCE_RAD,
+    DEFAULT_TIP_TOLERANCE_M,
+)
+from twin_server.toolpath.gcode import GcodeOptions, VectorConvention
 
 UPLOAD_FIELD = "file"
 TEXT_TYPES = ("application/json", "text/plain", "")
@@ -88,10 +96,15 @@ def cycle_range(from_cycle: int, to_cycle: int | None, default_span: int) -> tup
     return from_cycle, to_cycle
 
 
-def app_state(name: str) -> Callable[[Request], Any]:
-    """A dependency returning ``request.app.state.<name>`` (set once by ``create_app``)."""
+def app_state(name: str) -> Callable[[Request], Awaitable[Any]]:
+    """A dependency returning ``request.app.state.<name>`` (set once by ``create_app``).
 
-    def get(request: Request) -> Any:
+    ``async`` because FastAPI runs a plain ``def`` dependency in its thread pool: a hop to a
+    worker thread and back per request, which on a busy server (job and storage threads
+    holding the GIL) was most of a status poll's latency.
+    """
+
+    async def get(request: Request) -> Any:
         return getattr(request.app.state, name)
 
     get.__name__ = f"get_{name}"
@@ -107,15 +120,48 @@ PlansDep = Annotated[PlanService, Depends(app_state("plans"))]
 ModelsDep = Annotated[ModelService, Depends(app_state("models"))]
 ImproveDep = Annotated[ImproveService, Depends(app_state("improve"))]
 HealthDep = Annotated[HealthService, Depends(app_state("health"))]
+FleetDep = Annotated[FleetService, Depends(app_state("fleet"))]
 
 
-def get_toolpath_service(
+async def get_toolpath_service(
     repository: ToolpathRepositoryDep, machine: MachineDep, settings: SettingsDep
 ) -> ToolpathService:
     return ToolpathService(repository, machine, settings.max_interpolation_cycles)
 
 
 ToolpathServiceDep = Annotated[ToolpathService, Depends(get_toolpath_service)]
+
+
+async def gcode_options(
+    vector_convention: Annotated[
+        VectorConvention, Query(description="Sign of the program's tool vectors (I J K)")
+    ] = VectorConvention.TIP_TO_PIVOT,
+    tolerance_mm: Annotated[
+        float, Query(ge=1e-6, le=1, description="G01 fit: largest tool-tip error, mm")
+    ] = DEFAULT_TIP_TOLERANCE_M * MM_PER_M,
+    orientation_tolerance_deg: Annotated[
+        float,
+        Query(ge=1e-6, le=5, description="G01 and G06.2 A/C fit: largest orientation error, deg"),
+    ] = DEFAULT_ORIENTATION_TOLERANCE_RAD * DEG_PER_RAD,
+    chord_tolerance_mm: Annotated[
+        float,
+        Query(
+            ge=1e-4,
+            le=10,
+            description="G01: largest distance of the smoothed path from a programmed move, mm",
+        ),
+    ] = DEFAULT_CHORD_DEVIATION_M * MM_PER_M,
+) -> GcodeOptions:
+    """The G-code import options of an upload's query (mm and deg there, SI here)."""
+    return GcodeOptions(
+        vector_convention=vector_convention,
+        tip_tolerance_m=tolerance_mm * M_PER_MM,
+        orientation_tolerance_rad=orientation_tolerance_deg * RAD_PER_DEG,
+        chord_deviation_max_m=chord_tolerance_mm * M_PER_MM,
+    )
+
+
+GcodeOptionsDep = Annotated[GcodeOptions, Depends(gcode_options)]
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,7 +237,7 @@ async def read_upload(request: Request, settings: SettingsDep) -> Upload:
 UploadDep = Annotated[Upload, Depends(read_upload)]
 
 
-def require_write_access(request: Request) -> None:
+async def require_write_access(request: Request) -> None:
     """State-changing and costly requests (every POST) need ``Authorization: Bearer <token>``
     once the server binds beyond loopback (or whenever a token is configured); reading stays
     open."""

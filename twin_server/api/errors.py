@@ -14,28 +14,33 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
 from sqlalchemy.exc import DataError, DBAPIError, InterfaceError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from shared.errors import ContourTwinError
+from twin_server.api.schemas import ErrorBody
 from twin_server.controller.link import LinkError
 from twin_server.history import HistoryError
 from twin_server.repositories.toolpaths import StorageFullError
-from twin_server.services.errors import (
-    ConflictError,
-    FieldError,
-    LimitExceededError,
-    NotFoundError,
-    PayloadTooLargeError,
-    UnauthorizedError,
-    UnsupportedMediaTypeError,
-)
-from twin_server.toolpath.nurbs import ToolpathError
+from twin_server.services.errors import ConflictError, FieldError, LimitExceededError, NotFoundError
+from twin_server.toolpath.errors import ToolpathError
 
 log = logging.getLogger(__name__)
+
+
+class PayloadTooLargeError(ContourTwinError, ValueError):
+    """An upload is larger than the ``max_upload_bytes`` setting."""
+
+
+class UnsupportedMediaTypeError(ContourTwinError, ValueError):
+    """An upload's content type is none of those the endpoint reads."""
+
+
+class UnauthorizedError(ContourTwinError, PermissionError):
+    """A state-changing request without the API token (required beyond loopback)."""
+
 
 # First match wins: specific errors before the ContourTwinError root.
 ERROR_STATUS: tuple[tuple[type[ContourTwinError], int], ...] = (
@@ -56,13 +61,6 @@ ERROR_STATUS: tuple[tuple[type[ContourTwinError], int], ...] = (
 DATABASE_DOWN: tuple[type[Exception], ...] = (OperationalError, InterfaceError, PoolTimeoutError)
 """SQLAlchemy errors that mean "the database cannot be reached now" (503, not the request's
 fault): connection refused or lost, server shut down, no pool connection within the timeout."""
-
-
-class ErrorBody(BaseModel):
-    """What every error response holds."""
-
-    detail: str
-    where: str | None = None
 
 
 def status_for(exc: ContourTwinError) -> int:

@@ -14,9 +14,11 @@ from typing import Any, ClassVar
 from sqlalchemy import (
     JSON,
     BigInteger,
+    Boolean,
     DateTime,
     Float,
     ForeignKey,
+    Index,
     Integer,
     LargeBinary,
     MetaData,
@@ -170,13 +172,97 @@ class JobRow(Base):
     created_at: Mapped[datetime] = mapped_column(default=utc_now)
     started_at: Mapped[datetime | None] = mapped_column(nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(nullable=True)
+    # Fleet hand-over (docs/fleet-core.md): a job posted on any replica is started by the
+    # machine's owner, which stamps its replica id and lease epoch; every later write of the row
+    # is fenced by that epoch, so a replica that lost the machine can no longer change it.
+    allow_limit_excess: Mapped[bool] = mapped_column(Boolean, default=False)
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    owner_replica: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    epoch: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+
+
+class ReplicaRow(Base):
+    """A twin-server process of a fleet and its heartbeat (times from the database clock)."""
+
+    __tablename__ = "replicas"
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    started_at: Mapped[datetime] = mapped_column()
+    heartbeat_at: Mapped[datetime] = mapped_column()
+    workers: Mapped[int] = mapped_column(Integer)
+    workers_busy: Mapped[int] = mapped_column(Integer, default=0)
+
+
+class MachineLeaseRow(Base):
+    """Which replica owns a machine until when; ``epoch`` grows on every change of owner and is
+    the fencing token of every write the owner makes for the machine."""
+
+    __tablename__ = "machine_leases"
+    machine_id: Mapped[str] = mapped_column(ForeignKey("machines.id"), primary_key=True)
+    owner: Mapped[str] = mapped_column(String(64))
+    epoch: Mapped[int] = mapped_column(BigInteger)
+    acquired_at: Mapped[datetime] = mapped_column()
+    expires_at: Mapped[datetime] = mapped_column()
+
+
+class MachineStatusRow(Base):
+    """The latest status its owner polled from a machine, for the replicas that do not own it."""
+
+    __tablename__ = "machine_status"
+    machine_id: Mapped[str] = mapped_column(ForeignKey("machines.id"), primary_key=True)
+    owner: Mapped[str] = mapped_column(String(64))
+    epoch: Mapped[int] = mapped_column(BigInteger)
+    status: Mapped[dict[str, Any] | None] = mapped_column(nullable=True)
+    link_ok: Mapped[bool] = mapped_column(Boolean, default=False)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    job_id: Mapped[str | None] = mapped_column(String(36), nullable=True)
+    updated_at: Mapped[datetime] = mapped_column()
+
+
+class WorkItemRow(Base):
+    """One unit of CPU work (a plan build, ...) in the fleet's queue: queued, claimed by one
+    replica, then done or failed."""
+
+    __tablename__ = "work_items"
+    __table_args__ = (Index("ix_work_items_state_created_at", "state", "created_at"),)
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(32))
+    item_id: Mapped[str] = mapped_column(String(64))
+    state: Mapped[str] = mapped_column(String(16))
+    claimed_by: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    claimed_at: Mapped[datetime | None] = mapped_column(nullable=True)
+    heartbeat_at: Mapped[datetime | None] = mapped_column(nullable=True)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created_at: Mapped[datetime] = mapped_column()
 
 
 class SampleBlockRow(Base):
-    """Consecutive measured cycles of a job as raw ``SAMPLE_DTYPE`` records."""
+    """Consecutive measured cycles of a job as raw ``SAMPLE_DTYPE`` records.
+
+    ``job_created_at`` is the job's ``created_at`` on every block of the job: on PostgreSQL the
+    table is partitioned by range of it (a partition per UTC day, made ahead by
+    :class:`~twin_server.history.HistoryMaintenance`, plus a default partition), so all blocks
+    of a job share one partition and a range query of a job prunes to it; the primary key
+    (job, its creation time, first cycle) is what that query seeks. SQLite keeps one plain
+    table with the same columns and key.
+    """
 
     __tablename__ = "sample_blocks"
+    __table_args__ = ({"postgresql_partition_by": "RANGE (job_created_at)"},)
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    job_created_at: Mapped[datetime] = mapped_column(primary_key=True)
     first_cycle: Mapped[int] = mapped_column(Integer, primary_key=True)
     n_cycles: Mapped[int] = mapped_column(Integer)
     data: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class HistoryRetentionRow(Base):
+    """What the history retention has removed (one row, id 1): the samples of every job created
+    before ``expired_before`` are gone (readers say so instead of returning nothing); the rows
+    of jobs created before ``purged_before`` are known deleted (the next purge starts there)."""
+
+    __tablename__ = "history_retention"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    expired_before: Mapped[datetime | None] = mapped_column(nullable=True)
+    purged_before: Mapped[datetime | None] = mapped_column(nullable=True)
+    updated_at: Mapped[datetime] = mapped_column(default=utc_now)

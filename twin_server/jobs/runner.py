@@ -5,19 +5,21 @@ the ring's capacity ahead of ``nCmdReadIndex``; START once the ring is primed; r
 ``nSampleWriteIndex`` on and acknowledge them; change ``nHeartbeat`` every poll; the run ends
 when the state is DONE and every sample has arrived. Cancelling issues STOP (a controlled stop).
 
-Nothing here touches storage: the callbacks must only queue what they receive (the controller's
-watchdog holds the axes if a poll is late). A controller left in HOLDING, DONE or FAULT by an
-earlier run is RESET first, which also empties its command ring; the figures of the result
-(overruns, underruns, samples lost) are this run's: the status counters at the end minus those
-at START.
+What comes back goes to a :class:`StreamSink` (the job service's, or a test's). Nothing here
+touches storage: the sink must only queue what it receives (the controller's watchdog holds the
+axes if a poll is late). A controller left in HOLDING, DONE or FAULT by an earlier run is RESET
+first, which also empties its command ring; the figures of the :class:`StreamResult`
+(overruns, underruns, samples lost), which the job report carries, are this run's: the status
+counters at the end minus those at START. Gaps in the samples are the sink's to find from the
+blocks it received (every block carries its cycle numbers).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from dataclasses import dataclass
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -83,19 +85,42 @@ class StreamOptions:
     reset_timeout_s: float = 10.0
 
 
+class StreamSink(Protocol):
+    """Where :func:`stream_run` puts what the run produces, in this order: the sample base,
+    running, then samples and progress each poll; it asks :meth:`should_cancel` each poll.
+
+    Every method is called from the streaming thread and must return quickly (queue, never
+    store): the controller holds the axes when a poll is late.
+    """
+
+    def on_sample_base(self, index: int) -> None:
+        """The controller's sample index (``nSampleWriteIndex``) of run cycle 0, before START."""
+
+    def on_running(self) -> None:
+        """START was acknowledged: the controller runs the records."""
+
+    def on_samples(self, first_cycle: int, block: NDArray[Any]) -> None:
+        """The next block of ``SAMPLE_DTYPE`` records, run cycles ``first_cycle`` on, in
+        order (a copy: the sink may keep it)."""
+
+    def on_progress(self, received: int, total: int) -> None:
+        """Samples received so far of ``total`` run cycles (once per poll)."""
+
+    def should_cancel(self) -> bool:
+        """True to stop the run in a controlled way (STOP; then RunCancelledError)."""
+
+
 @dataclass
 class StreamResult:
-    """What came back from the run; the counters are this run's (end minus START)."""
+    """The run's figures, filled as the run goes; the counters are this run's (end minus
+    START). The job report carries overruns, underruns, samples lost and the duration."""
 
     cycles_sent: int = 0
     cycles_received: int = 0
-    gaps: list[tuple[int, int]] = field(default_factory=list)
     overruns: int = 0
     underruns: int = 0
     samples_lost: int = 0
     duration_s: float = 0.0
-    flags: int = 0
-    final_state: int = -1
 
 
 def error_text(status: Any) -> str:
@@ -165,21 +190,17 @@ def stream_run(
     records: RecordSource,
     n_cycles: int,
     options: StreamOptions,
-    on_samples: Callable[[int, NDArray[Any]], None],
+    sink: StreamSink,
     *,
-    should_cancel: Callable[[], bool] = lambda: False,
-    on_progress: Callable[[int, int], None] | None = None,
-    on_running: Callable[[], None] | None = None,
-    on_sample_base: Callable[[int], None] | None = None,
     result: StreamResult | None = None,
 ) -> StreamResult:
-    """Run ``n_cycles`` records through the controller behind ``link`` (open).
+    """Run ``n_cycles`` records through the controller behind ``link`` (open); returns the
+    run's figures.
 
-    ``on_samples(first_cycle, records)`` receives every block of samples in order;
-    ``on_sample_base(index)`` the controller's sample index of run cycle 0, before START. Raises
-    :class:`RunCancelledError` after a requested stop, :class:`RunError` on faults or a lost link;
-    in both cases every sample received until then has been passed to ``on_samples``, and
-    ``result`` (when given; filled as the run goes) holds the run's figures so far.
+    Raises :class:`RunCancelledError` after a requested stop (``sink.should_cancel()``),
+    :class:`RunError` on faults or a lost link; in both cases every sample received until then
+    has been passed to ``sink.on_samples``, and ``result`` (when given: it is filled as the run
+    goes, and is what is returned) holds the run's figures so far.
     """
     if n_cycles <= 0:
         raise RunError("nothing to run: the plan has no cycles")
@@ -202,8 +223,7 @@ def stream_run(
     cmd_base = _empty_ring(link, options)
     sample_cursor = _retrying(lambda: link.read_u64(SYM_SAMPLE_WRITE_INDEX), patience)
     _retrying(lambda: link.ack_samples(sample_cursor), patience)
-    if on_sample_base:
-        on_sample_base(sample_cursor)
+    sink.on_sample_base(sample_cursor)
     sent = 0
     heartbeat = 0
 
@@ -227,9 +247,7 @@ def stream_run(
     overruns0 = int(status["nOverruns"])
     underruns0 = int(status["nUnderruns"])
     lost0 = int(status["nSamplesLost"])
-    if on_running:
-        on_running()
-    expected_cycle = 0
+    sink.on_running()
     cancel_sent = False
     last_ok = time.monotonic()
     while True:
@@ -247,24 +265,19 @@ def stream_run(
             # Samples first, so nothing received is lost if a later step fails.
             available = sample_write - sample_cursor
             if available > SAMPLE_CAPACITY:
-                lost = available - SAMPLE_CAPACITY
-                result.gaps.append((expected_cycle, expected_cycle + lost))
-                sample_cursor += lost
-                expected_cycle += lost
+                # Overwritten before they were read: skipped (the sink sees the gap).
+                sample_cursor += available - SAMPLE_CAPACITY
                 available = SAMPLE_CAPACITY
             while available > 0:
                 k = min(available, options.block_cycles)
                 block = link.read_samples(sample_cursor, k).copy()
                 first = int(block["nCycle"][0])
-                if first != expected_cycle:
-                    result.gaps.append((expected_cycle, first))
                 cyc = block["nCycle"].astype(np.int64)
                 if k > 1 and np.any(np.diff(cyc) != 1):
                     raise RunError(
                         f"samples from cycle {first}: non-contiguous cycle indices in one block"
                     )
-                on_samples(first, block)
-                expected_cycle = int(cyc[-1]) + 1
+                sink.on_samples(first, block)
                 result.cycles_received += k
                 sample_cursor += k
                 available -= k
@@ -278,24 +291,21 @@ def stream_run(
         result.overruns = int(status["nOverruns"]) - overruns0
         result.underruns = int(status["nUnderruns"]) - underruns0
         result.samples_lost = int(status["nSamplesLost"]) - lost0
-        result.flags = int(status["nFlags"])
-        if on_progress:
-            on_progress(result.cycles_received, n_cycles)
+        sink.on_progress(result.cycles_received, n_cycles)
         if state == TwinState.FAULT:
             raise RunError(f"controller fault {int(status['nLastError'])}: {error_text(status)}")
         if cancel_sent:
             if state in (TwinState.IDLE, TwinState.DONE) and sample_write == sample_cursor:
-                result.final_state = state
                 result.duration_s = time.monotonic() - t_start
                 result.cycles_sent = sent
                 raise RunCancelledError(f"cancelled after {result.cycles_received} cycles")
-        elif should_cancel():
+        elif sink.should_cancel():
             link.control(ControlCommand.STOP)
             cancel_sent = True
         elif state == TwinState.DONE and sent == n_cycles and sample_write == sample_cursor:
             break
         elif state == TwinState.HOLDING and not cancel_sent:
-            why = StatusFlag(result.flags & (StatusFlag.UNDERRUN | StatusFlag.WATCHDOG))
+            why = StatusFlag(int(status["nFlags"]) & (StatusFlag.UNDERRUN | StatusFlag.WATCHDOG))
             raise RunError(f"controller went into a controlled hold ({why!r}) mid-run")
         else:
             try:
@@ -304,7 +314,6 @@ def stream_run(
                 time.sleep(options.poll_s / 2)
                 continue
         time.sleep(options.poll_s)
-    result.final_state = state
     result.cycles_sent = sent
     result.duration_s = time.monotonic() - t_start
     return result

@@ -3,9 +3,10 @@ feed optimisation beside it, and the service that stores plans (the only writer 
 
 from twin_server.planning.builder import LearnedOffset, Plan, build_plan
 from twin_server.planning.recipe import CompensationKind, CompensationMode, PlanRecipe
-from twin_server.planning.service import PlanService, ToolpathLoader, plan_result
+from twin_server.planning.service import CommandRange, PlanService, ToolpathLoader, plan_result
 
 __all__ = [
+    "CommandRange",
     "CompensationKind",
     "CompensationMode",
     "LearnedOffset",

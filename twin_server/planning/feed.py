@@ -8,7 +8,7 @@ through the per-cycle parameters). Velocities scale by λ, accelerations by abou
 about λ³, plus terms in dλ/dτ that the raised-cosine ramps keep small; the re-timed path is
 checked against every axis and tool-tip limit, and the ramps are lengthened where it breaks one.
 Each round compensates and predicts the re-timed path with the plan's own recipe (the
-``compensate`` callable of the plan pipeline, :mod:`twin_server.planning.builder`), maps each
+``compensate`` callable of the plan pipeline, :mod:`twin_server.planning.compensate`), maps each
 predicted cycle's contour error back to the original cycle of its foot point, lowers λ where the
 prediction exceeds ``target_fraction`` of the tolerance, and repeats.
 """
@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,9 +31,8 @@ from shared.machine import Machine
 from shared.units import MM_PER_M, UM_PER_M
 from twin_server.interpolation import Interpolation
 from twin_server.interpolation.schedule import pose_many
-
-if TYPE_CHECKING:
-    from twin_server.planning.builder import CompensatedRun
+from twin_server.planning.compensate import CompensatedRun, compensate_interpolation
+from twin_server.planning.recipe import PlanRecipe
 
 Array = NDArray[np.float64]
 
@@ -241,9 +240,6 @@ def optimise_feed(
         raise FeedOptimisationError(f"tolerance: expected a length > 0, got {tolerance_m!r}")
     opts = settings if settings is not None else FeedSettings()
     if compensate is None:
-        from twin_server.planning.builder import compensate_interpolation
-        from twin_server.planning.recipe import PlanRecipe
-
         recipe, limits = PlanRecipe(), model.command_limits
 
         def compensate(it: Interpolation) -> CompensatedRun:

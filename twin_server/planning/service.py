@@ -1,10 +1,12 @@
-"""The plan service: the only writer of plans and their command blocks, and the one (cached)
-loader of stored toolpaths.
+"""The plan service: the only writer of plans and their command blocks (through the plan
+repository), and the one (cached) loader of stored toolpaths.
 
 Every plan, whoever asks for it (``POST /toolpaths/{id}/plans``, a job by toolpath, improve,
-optimize-feed, learning), is inserted here with its recipe, built by
-:func:`~twin_server.planning.builder.build_plan` in the background or inline, and stored as
-command blocks plus a JSON result; recently used plans are kept in memory.
+optimize-feed, learning), is inserted here with its recipe and submitted to the work
+dispatcher (:mod:`twin_server.work`) as a :attr:`~twin_server.work.WorkKind.PLAN` item, or built
+inline; :meth:`PlanService.run_plan` rebuilds every input from the stored rows, so any process
+with the same database can build it. Results are stored as command blocks plus a JSON result;
+recently used plans are kept in memory.
 """
 
 from __future__ import annotations
@@ -14,42 +16,42 @@ import threading
 import time
 import uuid
 from collections import OrderedDict
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Engine, update
-from sqlalchemy.orm import Session
+from numpy.typing import NDArray
 
 from shared.command_limits import LimitUsage
 from shared.errors import ContourTwinError
 from shared.machine import Machine
-from twin_server.db.models import PlanRow
-from twin_server.history import BlockStore
+from twin_server.identification.estimation import model_with_servo, servo_from_json
 from twin_server.planning.builder import TORQUE_FIELD, LearnedOffset, Plan, build_plan
 from twin_server.planning.recipe import PlanRecipe
+from twin_server.repositories.models import ModelRepository
+from twin_server.repositories.plans import PlanRecord, PlanRepository, PlanState
 from twin_server.repositories.toolpaths import ToolpathRepository
-from twin_server.services.errors import ConflictError, NotFoundError
+from twin_server.services.errors import ConflictError, FieldError, NotFoundError
 from twin_server.services.interpolation import check_cycles
 from twin_server.services.machines import MachineRegistry
 from twin_server.simulation import RunMetrics
 from twin_server.toolpath.model import Toolpath
 from twin_server.toolpath.schema import ToolpathDocument, toolpath_from_document
+from twin_server.work import ThreadDispatcher, WorkDispatcher, WorkKind
 
 log = logging.getLogger(__name__)
 
 PLAN_BLOCK_CYCLES = 4096
 PLAN_CACHE_SIZE = 8
 TOOLPATH_CACHE_SIZE = 16
+MODEL_CACHE_SIZE = 16
+"""Models of stored versions kept built (a version never changes; a plan names its own)."""
 PROGRESS_WRITE_S = 0.5
 
 
 def _now() -> datetime:
     return datetime.now(UTC)
-
-
-def _iso(dt: datetime | None) -> str | None:
-    return None if dt is None else dt.astimezone(UTC).isoformat()
 
 
 def json_clean(value: Any) -> Any:
@@ -124,29 +126,50 @@ def plan_result(plan: Plan, k_ce: float | None) -> dict[str, Any]:
     )
 
 
+@dataclass(frozen=True, slots=True)
+class CommandRange:
+    """Every ``every``-th command record of cycles ``start .. stop`` of a plan of ``cycles``
+    cycles (``records``: ``COMMAND_DTYPE``, SI units)."""
+
+    plan_id: str
+    start: int
+    stop: int
+    every: int
+    cycles: int
+    records: NDArray[Any]
+
+
 class PlanService:
     """Plans of toolpaths on the configured machines, built from recipes.
 
     Plans live in the ``plans`` table (recipe, state, progress, result) and their command
-    records in ``plan_blocks``; this class is the only one that writes either.
+    records in ``plan_blocks``, both behind :class:`PlanRepository`; this class is the only one
+    that writes either. Builds run on ``dispatcher`` (default: a thread per plan in this
+    process), registered for :attr:`WorkKind.PLAN`.
     """
 
     def __init__(
         self,
-        engine: Engine,
+        repository: PlanRepository,
+        models: ModelRepository,
         registry: MachineRegistry,
         toolpaths: ToolpathLoader,
-        store: BlockStore,
         *,
+        dispatcher: WorkDispatcher | None = None,
         max_cycles: int | None = None,
     ) -> None:
-        self._engine = engine
+        self._repository = repository
+        self._models = models
         self._registry = registry
         self._toolpaths = toolpaths
-        self._store = store
+        self._dispatcher: WorkDispatcher = (
+            dispatcher if dispatcher is not None else ThreadDispatcher()
+        )
         self._max_cycles = max_cycles
         self._cache: OrderedDict[str, Plan] = OrderedDict()
+        self._servo_models: OrderedDict[int, Machine] = OrderedDict()
         self._lock = threading.Lock()
+        self._dispatcher.register(WorkKind.PLAN, self.run_plan)
 
     @property
     def toolpaths(self) -> ToolpathLoader:
@@ -172,15 +195,21 @@ class PlanService:
         offset: LearnedOffset | None = None,
         background: bool = True,
     ) -> str:
-        """Insert a queued plan of ``recipe`` with the machine's current model and build it (in a
-        thread unless ``background`` is False); returns its id.
+        """Insert a queued plan of ``recipe`` with the machine's current model and build it;
+        returns its id.
+
+        With ``background`` the plan is submitted to the work dispatcher, which builds it by
+        :meth:`run_plan` from the stored row alone (in a thread of this process, or in any
+        worker of a fleet); without, it is built in the caller's thread before this returns.
+        A plan with a learned ``offset`` (improve sessions) is always built in the caller's
+        thread: the offset is a per-cycle array that is not stored, so no other worker could
+        build it.
 
         Raises :class:`NotFoundError` (toolpath, machine) and :class:`LimitExceededError` (the
         toolpath needs more than ``max_cycles`` cycles) before anything is stored.
         """
-        toolpath = self.check_toolpath(toolpath_id, machine_id)  # before anything is stored
+        self.check_toolpath(toolpath_id, machine_id)  # before anything is stored
         entry = self._registry.get(machine_id)
-        model, version_id = entry.current_model, entry.model_version_id
         plan_id = uuid.uuid4().hex
         options: dict[str, Any] = {
             "mpcc": recipe.compensates,
@@ -191,44 +220,66 @@ class PlanService:
         }
         if recipe.ttp_tolerance_m is not None:
             options["ttp_tolerance_um"] = recipe.to_dict()["ttp_tolerance_um"]
-        with Session(self._engine) as s, s.begin():
-            s.add(
-                PlanRow(
-                    id=plan_id, toolpath_id=toolpath_id, machine_id=machine_id, options=options,
-                    state="queued", model_version_id=version_id,
-                )
-            )  # fmt: skip
-        args = (plan_id, toolpath, model, recipe, k_ce, offset)
-        if background:
-            threading.Thread(
-                target=self._build, args=args, daemon=True, name=f"plan-{plan_id[:8]}"
-            ).start()
+        self._repository.add(
+            plan_id,
+            toolpath_id=toolpath_id,
+            machine_id=machine_id,
+            model_version_id=entry.model_version_id,
+            options=options,
+        )
+        if offset is not None or not background:
+            self._run(plan_id, offset)
         else:
-            self._build(*args)
+            self._dispatcher.submit(WorkKind.PLAN, plan_id)
         return plan_id
 
-    def _set(self, plan_id: str, **values: Any) -> None:
-        with Session(self._engine) as s, s.begin():
-            s.execute(update(PlanRow).where(PlanRow.id == plan_id).values(**values))
+    def run_plan(self, plan_id: str) -> None:
+        """Build the stored plan ``plan_id`` (the :attr:`WorkKind.PLAN` runner): toolpath,
+        machine, model version, recipe and ``k_ce`` come from its row; progress, result and
+        failure go back into it. A plan that is done or failed already is left alone."""
+        self._run(plan_id, None)
 
-    def _build(
-        self,
-        plan_id: str,
-        toolpath: Toolpath,
-        model: Machine,
-        recipe: PlanRecipe,
-        k_ce: float | None,
-        offset: LearnedOffset | None,
-    ) -> None:
+    def _model(self, machine_id: str, version_id: int | None) -> Machine:
+        """The model of a stored plan: the machine file's, or the stored version's servo on it
+        (cached: a version never changes)."""
+        machine = self._registry.get(machine_id).machine
+        if version_id is None:
+            return machine
+        with self._lock:
+            cached = self._servo_models.get(version_id)
+            if cached is not None:
+                self._servo_models.move_to_end(version_id)
+                return cached
+        version = self._models.by_id(version_id)
+        if version is None or version.machine_id != machine_id:
+            raise NotFoundError(f"no model version row {version_id} for machine {machine_id}")
+        model = model_with_servo(machine, servo_from_json(version.servo))
+        with self._lock:
+            self._servo_models[version_id] = model
+            while len(self._servo_models) > MODEL_CACHE_SIZE:
+                self._servo_models.popitem(last=False)
+        return model
+
+    def _run(self, plan_id: str, offset: LearnedOffset | None) -> None:
         last = [0.0]
 
         def progress(pct: float, done: int) -> None:
             if time.monotonic() - last[0] > PROGRESS_WRITE_S or pct >= 100.0:
                 last[0] = time.monotonic()
-                self._set(plan_id, progress_pct=round(pct, 1), cycles_done=done)
+                self._repository.progress(plan_id, round(pct, 1), done)
 
         try:
-            self._set(plan_id, state="planning")
+            if not self._repository.claim(plan_id):
+                return
+            stored = self._record(plan_id)
+            recipe = PlanRecipe.from_dict(stored.options["recipe"])
+            if recipe.learning and offset is None:
+                raise ContourTwinError(
+                    "a plan with a learned correction is built by its caller (the offset is not "
+                    "stored)"
+                )
+            toolpath = self._toolpaths.toolpath(stored.toolpath_id)
+            model = self._model(stored.machine_id, stored.model_version_id)
             plan = build_plan(
                 toolpath,
                 model,
@@ -241,22 +292,17 @@ class PlanService:
                 (start, plan.command_records(start, min(start + PLAN_BLOCK_CYCLES, plan.cycles)))
                 for start in range(0, plan.cycles, PLAN_BLOCK_CYCLES)
             ]
-            self._store.append_many(plan_id, blocks)
-            self._set(
+            self._repository.finish(
                 plan_id,
-                state="done",
-                progress_pct=100.0,
-                cycles_done=plan.cycles,
-                cycles_total=plan.cycles,
-                result=plan_result(plan, k_ce),
+                blocks,
+                cycles=plan.cycles,
+                result=plan_result(plan, stored.options.get("k_ce")),
                 finished_at=_now(),
             )
             self._remember(plan_id, plan)
-        except Exception as exc:  # a plan thread reports every failure in the plan itself
+        except Exception as exc:  # a plan build reports every failure in the plan itself
             log.warning("plan %s failed: %s", plan_id, exc)
-            self._set(
-                plan_id, state="failed", error=f"{type(exc).__name__}: {exc}", finished_at=_now()
-            )
+            self._repository.fail(plan_id, f"{type(exc).__name__}: {exc}", finished_at=_now())
 
     def _remember(self, plan_id: str, plan: Plan) -> None:
         with self._lock:
@@ -265,26 +311,20 @@ class PlanService:
             while len(self._cache) > PLAN_CACHE_SIZE:
                 self._cache.popitem(last=False)
 
+    def _record(self, plan_id: str) -> PlanRecord:
+        record = self._repository.get(plan_id)
+        if record is None:
+            raise NotFoundError(f"no plan {plan_id!r}")
+        return record
+
+    def record(self, plan_id: str) -> PlanRecord:
+        """The stored plan ``plan_id``: inputs, state, progress, result (:class:`NotFoundError`
+        if there is none)."""
+        return self._record(plan_id)
+
     def get(self, plan_id: str) -> dict[str, Any]:
-        with Session(self._engine) as s:
-            row = s.get(PlanRow, plan_id)
-            if row is None:
-                raise NotFoundError(f"no plan {plan_id!r}")
-            return {
-                "id": row.id,
-                "toolpath_id": row.toolpath_id,
-                "machine_id": row.machine_id,
-                "options": row.options,
-                "model_version_id": row.model_version_id,
-                "state": row.state,
-                "progress_pct": row.progress_pct,
-                "cycles_done": row.cycles_done,
-                "cycles_total": row.cycles_total,
-                "result": row.result,
-                "error": row.error,
-                "created_at": _iso(row.created_at),
-                "finished_at": _iso(row.finished_at),
-            }
+        """:meth:`record` as a JSON-able document (:meth:`PlanRecord.document`)."""
+        return self._record(plan_id).document()
 
     def load(self, plan_id: str) -> Plan:
         """A finished plan (from the cache, else rebuilt from its stored records and result)."""
@@ -292,16 +332,16 @@ class PlanService:
             if plan_id in self._cache:
                 self._cache.move_to_end(plan_id)
                 return self._cache[plan_id]
-        info = self.get(plan_id)
-        if info["state"] != "done":
-            raise ConflictError(f"plan {plan_id} is {info['state']}, not done")
-        rec = self._store.query(plan_id)
-        result = info["result"]
+        info = self._record(plan_id)
+        if info.state is not PlanState.DONE or info.result is None:
+            raise ConflictError(f"plan {plan_id} is {info.state.value}, not done")
+        rec = self._repository.commands(plan_id)
+        result = info.result
         if rec.shape[0] != result["cycles"]:
             raise ContourTwinError(
                 f"plan {plan_id}: {rec.shape[0]} stored cycles, expected {result['cycles']}"
             )
-        machine = self._registry.get(info["machine_id"]).machine
+        machine = self._registry.get(info.machine_id).machine
         pred = result["predicted_si"]
         u_m = np.ascontiguousarray(rec["fAxisCmd"])
         names = rec.dtype.names or ()
@@ -326,3 +366,27 @@ class PlanService:
         )
         self._remember(plan_id, plan)
         return plan
+
+    def commands(
+        self,
+        plan_id: str,
+        from_cycle: int,
+        to_cycle: int | None,
+        *,
+        every: int,
+        max_records: int,
+    ) -> CommandRange:
+        """Every ``every``-th command record of cycles ``from_cycle .. to_cycle`` (exclusive;
+        None: to the end), clipped to the plan. :class:`ConflictError` until the plan is done;
+        :class:`FieldError` (``query.every``) beyond ``max_records`` records."""
+        plan = self.load(plan_id)
+        stop = plan.cycles if to_cycle is None else min(to_cycle, plan.cycles)
+        start = min(from_cycle, stop)
+        if (stop - start) // every > max_records:
+            raise FieldError(
+                f"query.every: a range of {(stop - start) // every} records exceeds "
+                f"{max_records} (setting TWIN_MAX_SAMPLE_QUERY_CYCLES; raise `every`)",
+                where="query.every",
+            )
+        records = plan.command_records(start, stop)[::every]
+        return CommandRange(plan_id, start, stop, every, plan.cycles, records)

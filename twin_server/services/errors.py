@@ -1,4 +1,6 @@
-"""Errors of the service layer that the REST layer maps to status codes (``api/errors.py``)."""
+"""Errors of the service layer (domain errors under the one root, ``shared.errors``); the REST
+layer maps them to status codes in its one table (``api/errors.py``), which also holds the
+errors only HTTP has (upload size, media type, authorization)."""
 
 from __future__ import annotations
 
@@ -7,18 +9,6 @@ from shared.errors import ContourTwinError
 
 class NotFoundError(ContourTwinError, LookupError):
     """No stored resource has the requested id."""
-
-
-class PayloadTooLargeError(ContourTwinError, ValueError):
-    """An upload is larger than the ``max_upload_bytes`` setting."""
-
-
-class UnsupportedMediaTypeError(ContourTwinError, ValueError):
-    """An upload's content type is none of those the endpoint reads."""
-
-
-class UnauthorizedError(ContourTwinError, PermissionError):
-    """A state-changing request without the API token (required beyond loopback)."""
 
 
 class ConflictError(ContourTwinError, RuntimeError):

@@ -8,6 +8,11 @@ samples and row updates with retries (backoff) while the database is unavailable
 computed from the samples the job received, so a database outage at any moment costs no report
 and no sample (within ``max_pending_cycles``). A job that was not finished when the server
 stopped is finalised at the next start from what was stored (``recover``).
+
+In a fleet (``ownership`` given) a job is started by the replica that owns its machine: one
+posted elsewhere is stored queued and adopted by the owner (:meth:`JobService.adopt`); every
+write of a started job is fenced by the owner's lease epoch, and a replica that takes a machine
+over finalises the jobs its previous owner left unfinished (:meth:`JobService.recover_machine`).
 """
 
 from __future__ import annotations
@@ -22,8 +27,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import Engine, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy import Engine
 
 from shared.ads_contract import COMMAND_DTYPE, SAMPLE_CAPACITY, SAMPLE_DTYPE, SYM_SAMPLE_WRITE_INDEX
 from shared.command_limits import CommandLimitError, LimitUsage, limit_usage
@@ -31,7 +35,6 @@ from shared.errors import ContourTwinError
 from shared.feedback import DU_MAX_PAPER
 from shared.units import MRAD_PER_RAD, UM_PER_M
 from twin_server.controller.link import ControllerLink
-from twin_server.db.models import JobRow
 from twin_server.history import BlockStore, HistoryWriter, block_gaps
 from twin_server.jobs.runner import (
     RunCancelledError,
@@ -41,13 +44,13 @@ from twin_server.jobs.runner import (
     stream_run,
 )
 from twin_server.planning import CompensationMode, Plan, PlanRecipe, PlanService
+from twin_server.repositories.jobs import TERMINAL_STATES, Fence, JobRepository
 from twin_server.services.errors import ConflictError, NotFoundError
-from twin_server.services.machines import MachineRegistry
+from twin_server.services.machines import MachineOwnership, MachineRegistry
 from twin_server.simulation import evaluate
 
 log = logging.getLogger(__name__)
 
-TERMINAL_STATES = ("done", "failed", "cancelled")
 PROGRESS_WRITE_S = 0.5
 RETRY_MIN_S = 0.5
 """First pause after a failed write (then doubled up to ``storage_retry_max_s``)."""
@@ -56,6 +59,10 @@ STREAM_ADS_TIMEOUT_MS = 200
 """ADS timeout of the streaming link: local round trips take < 1 ms, and a dead controller must
 fail its job within a second (the runner gives up after StreamOptions.link_timeout_s)."""
 RECOVERED_ERROR = "the twin server stopped during the job; samples received until then are kept"
+TAKEN_OVER_ERROR = (
+    "the replica running the job stopped or lost the machine; it was taken over and the samples "
+    "received until then are kept"
+)
 ROW_FIELDS = (
     "id", "machine_id", "toolpath_id", "plan_id", "mode", "k_ce", "model_version_id", "state",
     "progress_pct", "cycles_planned", "cycles_received", "gaps", "report", "error",
@@ -154,6 +161,10 @@ class LiveJob:
     """The final state, shown once stored or once ``final_state_wait_s`` has passed."""
     published: bool = False
     stored: threading.Event = field(default_factory=threading.Event)
+    fence: Fence | None = None
+    """``(replica, epoch)`` every write of the row requires (a fleet); None on a single server."""
+    lost: str | None = None
+    """Why the job stops although nobody cancelled it (its replica lost the machine)."""
 
     def document(self) -> dict[str, Any]:
         with self.lock:
@@ -168,6 +179,16 @@ def job_document(values: dict[str, Any]) -> dict[str, Any]:
     doc = {name: values.get(name) for name in ROW_FIELDS}
     for name in ("created_at", "started_at", "finished_at"):
         doc[name] = _iso(doc[name])
+    doc["samples_expired"] = False
+    return doc
+
+
+def stored_job_document(values: dict[str, Any], expired_before: datetime | None) -> dict[str, Any]:
+    """:func:`job_document` of a stored row; ``samples_expired`` says the history retention
+    (cut ``expired_before``) removed its samples, so an empty sample range is not a loss."""
+    doc = job_document(values)
+    created = values.get("created_at")
+    doc["samples_expired"] = bool(expired_before and created and created < expired_before)
     return doc
 
 
@@ -180,20 +201,32 @@ class JobRowWriter:
     :meth:`put` never waits on the database.
     """
 
-    def __init__(self, engine: Engine) -> None:
-        self._engine = engine
+    def __init__(self, repository: JobRepository) -> None:
+        self._repository = repository
         self._lock = threading.Lock()
         self._pending: dict[str, dict[str, Any]] = {}
         self._version: dict[str, int] = {}
         self._final: set[str] = set()
+        self._fence: dict[str, Fence] = {}
         self.last_error: str | None = None
 
-    def put(self, job_id: str, values: dict[str, Any], *, final: bool = False) -> None:
+    def put(
+        self,
+        job_id: str,
+        values: dict[str, Any],
+        *,
+        final: bool = False,
+        fence: Fence | None = None,
+    ) -> None:
+        """Queue ``values``; with ``fence`` they are written only while the row still has that
+        owner and epoch (else dropped: the machine changed hands)."""
         with self._lock:
             self._pending.setdefault(job_id, {}).update(values)
             self._version[job_id] = self._version.get(job_id, 0) + 1
             if final:
                 self._final.add(job_id)
+            if fence is not None:
+                self._fence[job_id] = fence
 
     @property
     def pending(self) -> int:
@@ -211,21 +244,56 @@ class JobRowWriter:
                 for job_id, values in self._pending.items()
                 if job_id not in self._final or not samples_pending(job_id)
             }
+            fences = {job_id: self._fence.get(job_id) for job_id in batch}
         if not batch:
             return []
-        with Session(self._engine) as s, s.begin():
-            for job_id, (_, values, _) in batch.items():
-                s.execute(update(JobRow).where(JobRow.id == job_id).values(**values))
+        matched = self._repository.update_many(
+            {job_id: (values, fences[job_id]) for job_id, (_, values, _) in batch.items()}
+        )
         finals = []
         with self._lock:
             for job_id, (version, _, final) in batch.items():
-                if self._version.get(job_id) != version:
+                fenced_out = fences[job_id] is not None and job_id not in matched
+                if fenced_out:
+                    log.warning("job %s: the machine changed hands; its writes are dropped", job_id)
+                elif self._version.get(job_id) != version:
                     continue  # newer values arrived meanwhile: written next time
                 del self._pending[job_id], self._version[job_id]
-                if final:
+                if final or fenced_out:
                     self._final.discard(job_id)
+                    self._fence.pop(job_id, None)
                     finals.append(job_id)
         return finals
+
+
+class _JobSink:
+    """Where a job's run puts its samples and progress (:class:`StreamSink`): memory and the
+    write-behind queues only, never the database."""
+
+    def __init__(self, service: JobService, job: LiveJob) -> None:
+        self._service = service
+        self._job = job
+        self._last_progress = 0.0
+
+    def on_sample_base(self, index: int) -> None:
+        self._service._update(self._job, sample_base_index=index)
+
+    def on_running(self) -> None:
+        self._service._update(self._job, state="running", started_at=_now())
+
+    def on_samples(self, first_cycle: int, block: NDArray[Any]) -> None:
+        self._service._writer.add(self._job.job_id, first_cycle, block)
+        self._job.blocks.append(block)
+        self._job.received += block.shape[0]
+
+    def on_progress(self, received: int, total: int) -> None:
+        if time.monotonic() - self._last_progress > PROGRESS_WRITE_S:
+            self._last_progress = time.monotonic()
+            pct = round(100.0 * received / total, 2)
+            self._service._update(self._job, progress_pct=pct, cycles_received=received)
+
+    def should_cancel(self) -> bool:
+        return self._job.cancel.is_set() or self._service._writer.overflowing
 
 
 class JobService:
@@ -245,13 +313,15 @@ class JobService:
         retry_max_s: float = 5.0,
         final_state_wait_s: float = 5.0,
         shutdown_flush_s: float = 10.0,
+        ownership: MachineOwnership | None = None,
     ) -> None:
-        self._engine = engine
+        self._repository = JobRepository(engine)
         self._registry = registry
         self._plans = plans
         self._samples = samples
         self._writer = writer
-        self._rows = JobRowWriter(engine)
+        self._rows = JobRowWriter(self._repository)
+        self._fleet = ownership
         self._watchdog_s = watchdog_s
         self._timeout_ms = ads_timeout_ms
         self._flush_s = flush_s
@@ -268,7 +338,8 @@ class JobService:
 
     # -- lifecycle
     def start(self) -> None:
-        self.recover()
+        if self._fleet is None:  # a fleet recovers each machine as it takes it over
+            self.recover()
         self._storage.start()
 
     def stop(self) -> None:
@@ -340,24 +411,37 @@ class JobService:
         The report is computed from the stored samples; a job whose every planned cycle is
         stored is done (its final state had not been stored), any other failed.
         """
-        with Session(self._engine) as s:
-            pending = s.scalars(select(JobRow).where(JobRow.state.not_in(TERMINAL_STATES))).all()
-            todo = [(r.id, r.machine_id, r.sample_base_index) for r in pending]
-        for job_id, machine_id, base in todo:
-            if base is not None:
-                try:
-                    self._refetch_tail(job_id, machine_id, int(base))
-                except ContourTwinError as exc:
-                    log.warning("job %s: could not fetch unstored samples: %s", job_id, exc)
-            self._finalise_stored(job_id, "failed", RECOVERED_ERROR)
+        for row in self._repository.unfinished():
+            self._recover_one(row, RECOVERED_ERROR, None)
 
-    def _finalise_stored(self, job_id: str, state: str, error: str) -> dict[str, Any]:
+    def recover_machine(self, machine_id: str, epoch: int) -> list[str]:
+        """A fleet replica that took ``machine_id`` over under ``epoch``: the jobs its previous
+        owner had started and not finished are fenced (theirs no more), then finalised as
+        :meth:`recover` does; returns their ids. Queued jobs nobody started stay queued."""
+        assert self._fleet is not None
+        fence = (self._fleet.replica_id, epoch)
+        rows = self._repository.take_over(machine_id, *fence)
+        for row in rows:
+            self._recover_one(row, TAKEN_OVER_ERROR, fence)
+        return [str(r["id"]) for r in rows]
+
+    def _recover_one(self, row: dict[str, Any], error: str, fence: Fence | None) -> None:
+        job_id, base = str(row["id"]), row["sample_base_index"]
+        if base is not None:
+            try:
+                self._refetch_tail(job_id, str(row["machine_id"]), int(base))
+            except ContourTwinError as exc:
+                log.warning("job %s: could not fetch unstored samples: %s", job_id, exc)
+        self._finalise_stored(job_id, "failed", error, fence)
+
+    def _finalise_stored(
+        self, job_id: str, state: str, error: str, fence: Fence | None = None
+    ) -> dict[str, Any]:
         """Final state, counts, gaps and report of a job without a live job, from the database."""
-        with Session(self._engine) as s:
-            row = s.get(JobRow, job_id)
-            if row is None:
-                raise NotFoundError(f"no job {job_id!r}")
-            values = {name: getattr(row, name) for name in ROW_FIELDS}
+        row = self._repository.get(job_id)
+        if row is None:
+            raise NotFoundError(f"no job {job_id!r}")
+        values = {name: row[name] for name in ROW_FIELDS}
         planned = int(values["cycles_planned"] or 0)
         received = self._samples.count(job_id)
         gaps = self._samples.gaps(job_id, planned or None)
@@ -380,8 +464,9 @@ class JobService:
             "report": report,
             "finished_at": _now(),
         }
-        with Session(self._engine) as s, s.begin():
-            s.execute(update(JobRow).where(JobRow.id == job_id).values(**final))
+        if not self._repository.update(job_id, final, fence):
+            log.warning("job %s: the machine changed hands while it was finalised", job_id)
+            return self.get(job_id)
         values.update(final)
         return job_document(values)
 
@@ -433,22 +518,48 @@ class JobService:
         if req.mode.uses_feedback and k_ce is None:
             k_ce = DEFAULT_K_CE
         job_id = uuid.uuid4().hex
-        if not self._registry.claim(req.machine_id, job_id):
-            raise ConflictError(f"machine {req.machine_id} is busy with job {entry.active_job}")
         values: dict[str, Any] = {
             "id": job_id, "machine_id": req.machine_id, "toolpath_id": toolpath_id,
             "plan_id": req.plan_id, "mode": req.mode.value, "k_ce": k_ce, "state": "queued",
             "model_version_id": None, "progress_pct": 0.0, "cycles_planned": 0,
             "cycles_received": 0, "gaps": [], "report": None, "error": None,
             "created_at": _now(), "started_at": None, "finished_at": None,
+            "allow_limit_excess": req.allow_limit_excess,
         }  # fmt: skip
+        fence: Fence | None = None
+        if self._fleet is not None:
+            epoch = self._fleet.epoch(req.machine_id)
+            if epoch is None:  # owned by another replica: it starts the job (hand-over)
+                self._insert_if_idle(values)
+                return job_document(values)
+            fence = (self._fleet.replica_id, epoch)
+            values.update(owner_replica=fence[0], epoch=fence[1])
+        if not self._registry.claim(req.machine_id, job_id):
+            raise ConflictError(f"machine {req.machine_id} is busy with job {entry.active_job}")
         try:
-            with Session(self._engine) as s, s.begin():
-                s.add(JobRow(**values))
+            if fence is None:
+                self._repository.insert(values)
+            else:
+                self._insert_if_idle(values)
         except Exception:
             self._registry.release(req.machine_id, job_id)
             raise
-        job = LiveJob(job_id, req, values)
+        return self._launch(job_id, req, values, k_ce, fence)
+
+    def _insert_if_idle(self, values: dict[str, Any]) -> None:
+        busy = self._repository.insert_if_idle(values)
+        if busy is not None:
+            raise ConflictError(f"machine {values['machine_id']} is busy with job {busy}")
+
+    def _launch(
+        self,
+        job_id: str,
+        req: JobRequest,
+        values: dict[str, Any],
+        k_ce: float | None,
+        fence: Fence | None,
+    ) -> dict[str, Any]:
+        job = LiveJob(job_id, req, values, fence=fence)
         with self._lock:
             self._live[job_id] = job
         t = threading.Thread(
@@ -457,6 +568,70 @@ class JobService:
         self._threads[job_id] = t
         t.start()
         return job.document()
+
+    # -- fleet hand-over
+    def adopt(self, job_id: str) -> bool:
+        """Start a queued job posted on another replica for a machine this one owns; False if
+        it is not this replica's to start (any more), or the machine is busy here."""
+        assert self._fleet is not None
+        row = self._repository.get(job_id)
+        if row is None or row["state"] != "queued" or row["owner_replica"] is not None:
+            return False
+        machine_id = str(row["machine_id"])
+        epoch = self._fleet.epoch(machine_id)
+        if epoch is None or not self._registry.claim(machine_id, job_id):
+            return False
+        try:
+            row = self._repository.adopt(job_id, self._fleet.replica_id, epoch)
+        except Exception:
+            self._registry.release(machine_id, job_id)
+            raise
+        if row is None:
+            self._registry.release(machine_id, job_id)
+            return False
+        req = JobRequest(
+            machine_id=machine_id,
+            mode=CompensationMode(row["mode"]),
+            toolpath_id=None if row["plan_id"] is not None else row["toolpath_id"],
+            plan_id=row["plan_id"],
+            k_ce=row["k_ce"],
+            allow_limit_excess=bool(row["allow_limit_excess"]),
+        )
+        values = {name: row[name] for name in ROW_FIELDS}
+        self._launch(job_id, req, values, row["k_ce"], (self._fleet.replica_id, epoch))
+        log.info("job %s: started for the request made on another replica", job_id)
+        return True
+
+    def adopt_queued(self, machine_ids: list[str]) -> int:
+        """Start the queued jobs of ``machine_ids`` (owned here); returns how many started."""
+        return sum(self.adopt(job_id) for job_id in self._repository.queued_for(machine_ids))
+
+    def honour_cancels(self) -> int:
+        """Cancel this replica's live jobs that a request on any replica asked to cancel."""
+        assert self._fleet is not None
+        done = 0
+        for job_id in self._repository.cancel_requested(self._fleet.replica_id):
+            with self._lock:
+                live = job_id in self._live
+            if live:
+                try:
+                    self.cancel(job_id)
+                    done += 1
+                except ConflictError:
+                    pass  # it ended meanwhile
+        return done
+
+    def machine_lost(self, machine_id: str) -> None:
+        """This replica lost ``machine_id``: its live job there stops (its writes are fenced
+        out, the new owner finalises the row)."""
+        with self._lock:
+            live = [j for j in self._live.values() if j.req.machine_id == machine_id]
+        for job in live:
+            log.warning(
+                "job %s: machine %s lost to another replica; stopping", job.job_id, machine_id
+            )
+            job.lost = f"this replica lost machine {machine_id} to another replica"
+            job.cancel.set()
 
     def cancel(self, job_id: str) -> dict[str, Any]:
         """Cancel in any state: queued or planning at once (the machine never moved), streaming
@@ -468,6 +643,8 @@ class JobService:
             info = self.get(job_id)
             if info["state"] in TERMINAL_STATES:
                 raise ConflictError(f"job {job_id} is already {info['state']}")
+            if self._fleet is not None:
+                return self._cancel_elsewhere(job_id)
             # A row no live job owns (its server stopped and recovery has not run): close it.
             return self._finalise_stored(job_id, "cancelled", "cancelled (no live job)")
         with job.lock:
@@ -493,28 +670,32 @@ class JobService:
             f"job {job_id} has finished on the machine; its final state is being stored"
         )
 
+    def _cancel_elsewhere(self, job_id: str) -> dict[str, Any]:
+        """A fleet job this replica does not run: closed at once if no owner started it yet,
+        else flagged for its owner, which stops the run (the answer shows the state before)."""
+        final = {"state": "cancelled", "error": "cancelled while queued", "finished_at": _now()}
+        if not self._repository.cancel_unstarted(
+            job_id, final
+        ) and not self._repository.request_cancel(job_id):
+            raise ConflictError(f"job {job_id} is already {self.get(job_id)['state']}")
+        return self.get(job_id)
+
     def get(self, job_id: str) -> dict[str, Any]:
         with self._lock:
             job = self._live.get(job_id)
         if job is not None:
             return job.document()
-        with Session(self._engine) as s:
-            row = s.get(JobRow, job_id)
-            if row is None:
-                raise NotFoundError(f"no job {job_id!r}")
-            return self._doc(row)
+        row = self._repository.get(job_id)
+        if row is None:
+            raise NotFoundError(f"no job {job_id!r}")
+        return stored_job_document(row, self._samples.expired_before())
 
     def list(self, limit: int = 200) -> list[dict[str, Any]]:
-        with Session(self._engine) as s:
-            rows = s.scalars(select(JobRow).order_by(JobRow.created_at.desc()).limit(limit)).all()
-            docs = [self._doc(r) for r in rows]
+        cut = self._samples.expired_before()
+        docs = [stored_job_document(row, cut) for row in self._repository.newest(limit)]
         with self._lock:
             live = dict(self._live)
         return [live[d["id"]].document() if d["id"] in live else d for d in docs]
-
-    @staticmethod
-    def _doc(row: JobRow) -> dict[str, Any]:
-        return job_document({name: getattr(row, name) for name in ROW_FIELDS})
 
     def samples(self, job_id: str, from_cycle: int, to_cycle: int | None) -> NDArray[Any]:
         self.get(job_id)
@@ -575,7 +756,7 @@ class JobService:
             if job.phase == "final":
                 return  # cancelled meanwhile: the final values must stay the last
             job.values.update(shown)
-            self._rows.put(job.job_id, values)
+            self._rows.put(job.job_id, values, fence=job.fence)
 
     def _publish_final(self, job: LiveJob, final: dict[str, Any], *, wait: bool) -> None:
         """Queue the final values; with ``wait``, show them once stored or after
@@ -584,7 +765,7 @@ class JobService:
         with job.lock:
             job.final_values = final
             job.published = not wait
-        self._rows.put(job.job_id, final, final=True)
+        self._rows.put(job.job_id, final, final=True, fence=job.fence)
         self._kick.set()
         if wait and not job.stored.wait(self._final_wait_s):
             log.warning(
@@ -628,6 +809,8 @@ class JobService:
             with job.lock:
                 if job.phase != "planning":
                     return  # cancelled while planning: the machine never moved
+                if job.lost is not None:
+                    raise RunError(job.lost)  # never start a machine this replica lost
                 job.phase = "streaming"
             self._update(
                 job,
@@ -644,39 +827,17 @@ class JobService:
                 feedback=req.mode.uses_feedback,
                 watchdog_s=self._watchdog_s,
             )
-            last = [0.0]
-
-            def on_samples(first: int, block: NDArray[Any]) -> None:
-                self._writer.add(job_id, first, block)
-                job.blocks.append(block)
-                job.received += block.shape[0]
-
-            def on_progress(done: int, total: int) -> None:
-                if time.monotonic() - last[0] > PROGRESS_WRITE_S:
-                    last[0] = time.monotonic()
-                    pct = round(100.0 * done / total, 2)
-                    self._update(job, progress_pct=pct, cycles_received=done)
-
-            def should_cancel() -> bool:
-                return job.cancel.is_set() or self._writer.overflowing
-
-            def on_running() -> None:
-                self._update(job, state="running", started_at=_now())
-
-            def on_sample_base(base: int) -> None:
-                self._update(job, sample_base_index=base)
-
             stream_run(
-                link, plan.command_records, plan.cycles, options, on_samples,
-                should_cancel=should_cancel, on_progress=on_progress,
-                on_running=on_running, on_sample_base=on_sample_base, result=result,
+                link, plan.command_records, plan.cycles, options, _JobSink(self, job),
+                result=result,
             )  # fmt: skip
         except RunCancelledError as exc:
-            state, error = (
-                ("failed", f"history store unavailable: {self._writer.last_error}")
-                if self._writer.overflowing
-                else ("cancelled", str(exc))
-            )
+            if job.lost is not None:
+                state, error = "failed", f"{job.lost}; stopped with a controlled stop"
+            elif self._writer.overflowing:
+                state, error = "failed", f"history store unavailable: {self._writer.last_error}"
+            else:
+                state, error = "cancelled", str(exc)
         except Exception as exc:  # every failure ends in the job's record
             log.warning("job %s failed: %s", job_id, exc)
             state, error = "failed", f"{type(exc).__name__}: {exc}"

@@ -2,7 +2,9 @@
 
 Each machine gets its own poller thread with its own ADS link (pyads shares one TCP connection
 per host underneath); the latest status is kept as a JSON-able snapshot with its age, and
-subscribers (the server-sent-events stream) are woken on every new snapshot.
+subscribers (the server-sent-events stream) are woken on every new snapshot. In a fleet only the
+machines this replica owns are polled (each poll also goes to a status sink, the database); the
+others' snapshots are mirrored from what their owners stored (:meth:`MachineRegistry.mirror`).
 """
 
 from __future__ import annotations
@@ -11,8 +13,9 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Protocol
 
 from shared.ads_contract import StatusFlag, TwinState
 from shared.axes import AXIS_NAMES, LINEAR_AXES, Axis
@@ -57,6 +60,23 @@ def status_document(status: Any) -> dict[str, Any]:
     }
 
 
+class MachineOwnership(Protocol):
+    """Which machines this replica may act for (a fleet's lease keeper)."""
+
+    replica_id: str
+
+    def epoch(self, machine_id: str) -> int | None:
+        """The lease epoch under which this replica owns ``machine_id`` and may write for it
+        (its jobs, its status), or None when it does not own it (or not yet: a takeover is
+        still recovering the machine's jobs)."""
+        ...
+
+
+StatusSink = Callable[[str, dict[str, Any] | None, str | None, str | None], bool]
+"""Called after each poll with ``(machine_id, document or None, link error, active job)``;
+returns False once this replica no longer owns the machine (the poller then stops)."""
+
+
 @dataclass
 class StatusSnapshot:
     """The latest status of one machine and when it was read (monotonic clock)."""
@@ -81,6 +101,14 @@ class MachineEntry:
     changed: threading.Condition = field(default_factory=threading.Condition)
     model: Machine | None = None
     model_version_id: int | None = None
+    owned: bool = True
+    """Polled by this process (always, on a single server); else mirrored from its owner."""
+    remote_job: str | None = None
+    """The owner's active job of a machine this replica does not own."""
+
+    @property
+    def shown_job(self) -> str | None:
+        return self.active_job if self.owned else self.remote_job
 
     @property
     def current_model(self) -> Machine:
@@ -99,13 +127,19 @@ class StatusPoller(threading.Thread):
     reached (each attempt costs AdsLib a connect and a line on stderr)."""
 
     def __init__(
-        self, entry: MachineEntry, period_s: float, timeout_ms: int, retry_max_s: float = 5.0
+        self,
+        entry: MachineEntry,
+        period_s: float,
+        timeout_ms: int,
+        retry_max_s: float = 5.0,
+        sink: StatusSink | None = None,
     ) -> None:
         super().__init__(name=f"status-{entry.config.id}", daemon=True)
         self._entry = entry
         self._period_s = period_s
         self._timeout_ms = timeout_ms
         self._retry_max_s = max(retry_max_s, period_s)
+        self._sink = sink
         self._stop_event = threading.Event()
 
     def stop(self) -> None:
@@ -123,17 +157,21 @@ class StatusPoller(threading.Thread):
                 if link is None:
                     link = ControllerLink(entry.address, self._timeout_ms)
                     link.open()
-                doc = status_document(link.read_status())
-                self._publish(doc, None)
+                doc: dict[str, Any] | None = status_document(link.read_status())
+                error: str | None = None
                 retry_s = self._period_s
             except ContourTwinError as exc:
                 if link is not None:
                     link.close()
                     link = None
-                self._publish(None, str(exc))
-                if connecting:  # a failed reconnect: wait longer before the next one
-                    step_s = retry_s
+                doc, error = None, str(exc)
+                if connecting:  # a failed reconnect: wait longer before the next one,
+                    step_s = retry_s  # counted from now (a slow attempt must not shorten it)
                     retry_s = min(retry_s * 2.0, self._retry_max_s)
+                    next_t = time.monotonic()
+            self._publish(doc, error)
+            if self._sink is not None and not self._sink_once(doc, error):
+                break  # the machine changed hands: never write for it again
             next_t += step_s
             delay = next_t - time.monotonic()
             if delay < 0:  # fell behind (reconnect timeouts): re-anchor instead of bursting
@@ -142,6 +180,14 @@ class StatusPoller(threading.Thread):
             self._stop_event.wait(delay)
         if link is not None:
             link.close()
+
+    def _sink_once(self, doc: dict[str, Any] | None, error: str | None) -> bool:
+        assert self._sink is not None
+        try:
+            return self._sink(self._entry.config.id, doc, error, self._entry.active_job)
+        except Exception as exc:  # the database may be away: the next poll writes again
+            log.debug("status of %s not stored: %s", self._entry.config.id, exc)
+            return True
 
     def _publish(self, doc: dict[str, Any] | None, error: str | None) -> None:
         entry = self._entry
@@ -175,21 +221,84 @@ class MachineRegistry:
         self.stale_s = stale_s
         self._timeout_ms = timeout_ms
         self._retry_max_s = retry_max_s
-        self._pollers: list[StatusPoller] = []
+        self._pollers: dict[str, StatusPoller] = {}
         self._lock = threading.Lock()
 
     def start(self) -> None:
-        for entry in self._entries.values():
-            poller = StatusPoller(entry, self._poll_s, self._timeout_ms, self._retry_max_s)
-            poller.start()
-            self._pollers.append(poller)
+        """Poll every machine (the single server)."""
+        for machine_id in self._entries:
+            self.start_polling(machine_id)
 
     def stop(self) -> None:
-        for p in self._pollers:
+        with self._lock:
+            pollers = list(self._pollers.values())
+            self._pollers.clear()
+        for p in pollers:
             p.stop()
-        for p in self._pollers:
+        for p in pollers:
             p.join(timeout=5)
-        self._pollers.clear()
+
+    def start_polling(self, machine_id: str, sink: StatusSink | None = None) -> None:
+        """Own and poll ``machine_id`` (a fleet replica that acquired it); each poll also goes
+        to ``sink``."""
+        entry = self.get(machine_id)
+        with self._lock:
+            if machine_id in self._pollers:
+                return
+            entry.owned = True
+            entry.remote_job = None
+            poller = StatusPoller(entry, self._poll_s, self._timeout_ms, self._retry_max_s, sink)
+            self._pollers[machine_id] = poller
+        poller.start()
+
+    def stop_polling(self, machine_id: str) -> None:
+        """Stop polling ``machine_id`` and mirror it from now on (it changed hands)."""
+        entry = self.get(machine_id)
+        with self._lock:
+            poller = self._pollers.pop(machine_id, None)
+            entry.owned = False
+        if poller is not None:
+            poller.stop()
+            if poller is not threading.current_thread():
+                poller.join(timeout=5)
+
+    def disown_all(self) -> None:
+        """Mark every machine as mirrored (a fleet replica before it owns any)."""
+        with self._lock:
+            for entry in self._entries.values():
+                entry.owned = False
+
+    def mirror(
+        self,
+        machine_id: str,
+        document: dict[str, Any] | None,
+        link_ok: bool,
+        error: str | None,
+        age_s: float,
+        job_id: str | None,
+    ) -> None:
+        """The status of a machine another replica owns, as its owner stored it ``age_s`` ago;
+        ignored while this replica owns the machine."""
+        entry = self._entries.get(machine_id)
+        if entry is None:
+            return
+        with self._lock:
+            if entry.owned:
+                return
+            entry.remote_job = job_id
+        with entry.changed:
+            snap = entry.snapshot
+            changed = snap.document != document or snap.link_ok != link_ok
+            if document is not None:
+                if snap.document != document:
+                    snap.document = document
+                    snap.document_json = json.dumps(document).encode()
+                snap.read_at = time.monotonic() - age_s
+            snap.link_ok = link_ok
+            snap.link_error = error
+            if changed:
+                snap.version += 1
+                entry.changed.notify_all()
 
     def ids(self) -> list[str]:
         return list(self._entries)
@@ -260,7 +369,7 @@ class MachineRegistry:
         entry, snap, link = self._read_snapshot(machine_id)
         return {
             "machine_id": machine_id,
-            "job_id": entry.active_job,
+            "job_id": entry.shown_job,
             "status": None if snap.document is None else dict(snap.document),
             "link": link,
             "version": snap.version,
@@ -270,7 +379,7 @@ class MachineRegistry:
         """:meth:`status` as JSON bytes; the status document is serialised once per poll, not
         per request (50 clients at 10 Hz)."""
         entry, snap, link = self._read_snapshot(machine_id)
-        head = json.dumps({"machine_id": machine_id, "job_id": entry.active_job})[:-1]
+        head = json.dumps({"machine_id": machine_id, "job_id": entry.shown_job})[:-1]
         tail = json.dumps({"link": link, "version": snap.version})[1:]
         return b"".join((head.encode(), b', "status": ', snap.document_json, b", ", tail.encode()))
 

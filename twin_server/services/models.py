@@ -19,13 +19,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import Engine, func, select, update
-from sqlalchemy.orm import Session
 
 from shared.ads_contract import StatusFlag
 from shared.errors import ContourTwinError
 from shared.machine import Machine
-from twin_server.db.models import JobRow, ModelVersionRow
 from twin_server.history import BlockStore
 from twin_server.identification.estimation import (
     IdentificationError,
@@ -45,6 +42,8 @@ from twin_server.planning import (
 )
 from twin_server.planning.builder import align_offset
 from twin_server.planning.service import json_clean
+from twin_server.repositories.models import ModelRepository, ModelVersionRecord
+from twin_server.repositories.plans import PlanRecord, PlanState
 from twin_server.services.errors import ConflictError, NotFoundError
 from twin_server.services.jobs import TERMINAL_STATES, JobRequest, JobService
 from twin_server.services.machines import MachineRegistry
@@ -71,19 +70,39 @@ def _servo_document(servo: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     return {row["axis"]: {k: v for k, v in row.items() if k != "axis"} for row in servo}
 
 
+@dataclass(frozen=True, slots=True)
+class ModelVersion:
+    """A model version of a machine as clients see it.
+
+    ``id`` is the stored row's id (None for version 0, the machine file); ``in_use``: the model
+    the machine's next plans use; ``servo`` the per-axis servo parameters by axis name;
+    ``fit`` the identification's report (None for the machine file).
+    """
+
+    machine_id: str
+    id: int | None
+    version: int
+    source: str
+    promoted: bool
+    in_use: bool
+    created_at: datetime | None
+    servo: dict[str, dict[str, float]]
+    fit: dict[str, Any] | None
+
+
 # ---------------------------------------------------------------------------- versions
 class ModelService:
     """Model versions: list, identify, promote; plans made with a model's friction."""
 
     def __init__(
         self,
-        engine: Engine,
+        repository: ModelRepository,
         registry: MachineRegistry,
         plans: PlanService,
         jobs: JobService,
         samples: BlockStore,
     ) -> None:
-        self._engine = engine
+        self._repository = repository
         self._registry = registry
         self._plans = plans
         self._jobs = jobs
@@ -105,107 +124,71 @@ class ModelService:
     # -- start-up
     def load_promoted(self) -> None:
         """Make each machine's promoted version (if any) the model its new plans use."""
-        with Session(self._engine) as s:
-            rows = s.scalars(select(ModelVersionRow).where(ModelVersionRow.promoted)).all()
-            found = [(r.machine_id, r.id, r.version, list(r.servo)) for r in rows]
-        for machine_id, row_id, version, servo in found:
-            if machine_id not in self._registry.ids():
+        for row in self._repository.promoted():
+            if row.machine_id not in self._registry.ids():
                 continue
-            entry = self._registry.get(machine_id)
-            model = model_with_servo(entry.machine, servo_from_json(servo))
-            self._registry.set_model(machine_id, model, row_id)
-            log.info("machine %s: model version %d promoted", machine_id, version)
+            entry = self._registry.get(row.machine_id)
+            model = model_with_servo(entry.machine, servo_from_json(row.servo))
+            self._registry.set_model(row.machine_id, model, row.id)
+            log.info("machine %s: model version %d promoted", row.machine_id, row.version)
 
     # -- reading
-    def _file_document(self, machine_id: str) -> dict[str, Any]:
+    def _file_version(self, machine_id: str) -> ModelVersion:
         entry = self._registry.get(machine_id)
-        return {
-            "machine_id": machine_id,
-            "id": None,
-            "version": MACHINE_FILE_VERSION,
-            "source": "machine_file",
-            "promoted": entry.model_version_id is None,
-            "in_use": entry.model_version_id is None,
-            "created_at": None,
-            "servo": _servo_document(servo_to_json(entry.machine.servo)),
-            "fit": None,
-        }
+        return ModelVersion(
+            machine_id=machine_id,
+            id=None,
+            version=MACHINE_FILE_VERSION,
+            source="machine_file",
+            promoted=entry.model_version_id is None,
+            in_use=entry.model_version_id is None,
+            created_at=None,
+            servo=_servo_document(servo_to_json(entry.machine.servo)),
+            fit=None,
+        )
 
-    def _document(self, row: ModelVersionRow, *, full: bool = True) -> dict[str, Any]:
+    def _version(self, row: ModelVersionRecord) -> ModelVersion:
         entry = self._registry.get(row.machine_id)
-        fit = row.fit or {}
-        doc = {
-            "machine_id": row.machine_id,
-            "id": row.id,
-            "version": row.version,
-            "source": row.source,
-            "promoted": row.promoted,
-            "in_use": entry.model_version_id == row.id,
-            "created_at": row.created_at.astimezone(UTC).isoformat(),
-            "servo": _servo_document(list(row.servo)),
-        }
-        if full:
-            doc["fit"] = fit
-        else:
-            doc["fit"] = {
-                "job_ids": fit.get("job_ids", []),
-                "status": {a: v["status"] for a, v in fit.get("axes", {}).items()},
-            }
-        return doc
+        return ModelVersion(
+            machine_id=row.machine_id,
+            id=row.id,
+            version=row.version,
+            source=row.source,
+            promoted=row.promoted,
+            in_use=entry.model_version_id == row.id,
+            created_at=row.created_at,
+            servo=_servo_document(row.servo),
+            fit=row.fit or {},
+        )
 
-    def versions(self, machine_id: str) -> list[dict[str, Any]]:
+    def versions(self, machine_id: str) -> list[ModelVersion]:
         """Every version of the machine, version 0 (the machine file) first."""
         self._registry.get(machine_id)
-        with Session(self._engine) as s:
-            rows = s.scalars(
-                select(ModelVersionRow)
-                .where(ModelVersionRow.machine_id == machine_id)
-                .order_by(ModelVersionRow.version)
-            ).all()
-            docs = [self._document(r, full=False) for r in rows]
-        return [self._file_document(machine_id), *docs]
+        rows = self._repository.versions(machine_id)
+        return [self._file_version(machine_id), *(self._version(r) for r in rows)]
 
-    def _row(self, s: Session, machine_id: str, version: int) -> ModelVersionRow:
-        row = s.scalars(
-            select(ModelVersionRow).where(
-                ModelVersionRow.machine_id == machine_id, ModelVersionRow.version == version
-            )
-        ).one_or_none()
+    def _row(self, machine_id: str, version: int) -> ModelVersionRecord:
+        row = self._repository.version(machine_id, version)
         if row is None:
             raise NotFoundError(f"machine {machine_id} has no model version {version}")
         return row
 
-    def get(self, machine_id: str, version: int) -> dict[str, Any]:
+    def get(self, machine_id: str, version: int) -> ModelVersion:
         self._registry.get(machine_id)
         if version == MACHINE_FILE_VERSION:
-            return self._file_document(machine_id)
-        with Session(self._engine) as s:
-            return self._document(self._row(s, machine_id, version))
+            return self._file_version(machine_id)
+        return self._version(self._row(machine_id, version))
 
     def version_number(self, machine_id: str, row_id: int | None) -> int:
         """The per-machine version number of a ``model_versions`` row id (None: 0)."""
         if row_id is None:
             return MACHINE_FILE_VERSION
-        with Session(self._engine) as s:
-            row = s.get(ModelVersionRow, row_id)
-            if row is None or row.machine_id != machine_id:
-                raise NotFoundError(f"no model version row {row_id} for machine {machine_id}")
-            return row.version
+        row = self._repository.by_id(row_id)
+        if row is None or row.machine_id != machine_id:
+            raise NotFoundError(f"no model version row {row_id} for machine {machine_id}")
+        return row.version
 
     # -- identification
-    def _job_ids_in_range(
-        self, machine_id: str, time_from: datetime | None, time_to: datetime | None
-    ) -> list[str]:
-        stmt = select(JobRow.id).where(
-            JobRow.machine_id == machine_id, JobRow.state.in_(TERMINAL_STATES)
-        )
-        if time_to is not None:
-            stmt = stmt.where(JobRow.started_at <= time_to)
-        if time_from is not None:
-            stmt = stmt.where(JobRow.finished_at >= time_from)
-        with Session(self._engine) as s:
-            return list(s.scalars(stmt.order_by(JobRow.created_at)).all())
-
     def _runs(self, machine_id: str, job_ids: list[str]) -> list[RunData]:
         runs: list[RunData] = []
         for job_id in job_ids:
@@ -246,12 +229,14 @@ class ModelService:
         time_to: datetime | None = None,
         promote: bool = False,
         options: IdentificationOptions | None = None,
-    ) -> dict[str, Any]:
+    ) -> ModelVersion:
         """Identify the machine's servo parameters from the given jobs (or the finished jobs
         overlapping the time range) and store the result as a new version."""
         entry = self._registry.get(machine_id)
         if job_ids is None:
-            job_ids = self._job_ids_in_range(machine_id, time_from, time_to)
+            job_ids = self._repository.finished_job_ids(
+                machine_id, TERMINAL_STATES, time_from, time_to
+            )
             if not job_ids:
                 raise IdentificationError(
                     f"machine {machine_id}: no finished job in the time range"
@@ -263,48 +248,24 @@ class ModelService:
         fit = json_clean(ident.to_dict())
         fit["job_ids"] = list(job_ids)
         fit["previous_version"] = previous_version
-        with self._lock, Session(self._engine) as s, s.begin():
-            latest = s.scalar(
-                select(func.max(ModelVersionRow.version)).where(
-                    ModelVersionRow.machine_id == machine_id
-                )
-            )
-            row = ModelVersionRow(
-                machine_id=machine_id,
-                version=int(latest or 0) + 1,
-                servo=ident.servo_json(),
-                source="identification",
-                fit=fit,
-                promoted=False,
-            )
-            s.add(row)
-            s.flush()
-            version = row.version
+        version = self._repository.add(
+            machine_id, servo=ident.servo_json(), source="identification", fit=fit
+        ).version
         if promote:
             return self.promote(machine_id, version)
         return self.get(machine_id, version)
 
-    def promote(self, machine_id: str, version: int) -> dict[str, Any]:
+    def promote(self, machine_id: str, version: int) -> ModelVersion:
         """Make ``version`` the model of the machine's next plans (0: the machine file)."""
         entry = self._registry.get(machine_id)
-        with self._lock, Session(self._engine) as s, s.begin():
+        with self._lock:
             if version == MACHINE_FILE_VERSION:
                 row_id, model = None, entry.machine
             else:
-                row = self._row(s, machine_id, version)
+                row = self._row(machine_id, version)
                 row_id = row.id
-                model = model_with_servo(entry.machine, servo_from_json(list(row.servo)))
-            s.execute(
-                update(ModelVersionRow)
-                .where(ModelVersionRow.machine_id == machine_id)
-                .values(promoted=False)
-            )
-            if row_id is not None:
-                s.execute(
-                    update(ModelVersionRow)
-                    .where(ModelVersionRow.id == row_id)
-                    .values(promoted=True)
-                )
+                model = model_with_servo(entry.machine, servo_from_json(row.servo))
+            self._repository.promote(machine_id, row_id)
             self._registry.set_model(machine_id, model, row_id)
         return self.get(machine_id, version)
 
@@ -336,8 +297,8 @@ class ModelService:
             toolpath_id, machine_id, recipe, k_ce=k_ce, offset=offset, background=background
         )
 
-    def plan(self, plan_id: str) -> dict[str, Any]:
-        return self._plans.get(plan_id)
+    def plan(self, plan_id: str) -> PlanRecord:
+        return self._plans.record(plan_id)
 
 
 # ---------------------------------------------------------------------------- improve loop
@@ -445,9 +406,9 @@ class ImproveService:
                 plan_id = models.create_plan(
                     req.machine_id, req.toolpath_id, k_ce=req.k_ce, offset=offset
                 )
-                plan_doc = models.plan(plan_id)
-                if plan_doc["state"] != "done":
-                    raise ContourTwinError(f"run {run}: planning failed: {plan_doc['error']}")
+                planned = models.plan(plan_id)
+                if planned.state is not PlanState.DONE:
+                    raise ContourTwinError(f"run {run}: planning failed: {planned.error}")
                 job = jobs.create(
                     JobRequest(
                         machine_id=req.machine_id, mode=req.mode, plan_id=plan_id, k_ce=req.k_ce
@@ -503,8 +464,8 @@ class ImproveService:
                     "versions",
                     {
                         "after_run": run,
-                        "version": new["version"],
-                        "status": {a: v["status"] for a, v in new["fit"]["axes"].items()},
+                        "version": new.version,
+                        "status": {a: v["status"] for a, v in (new.fit or {})["axes"].items()},
                     },
                 )
             self._update(session_id, state="done", finished_at=_now().isoformat())

@@ -16,24 +16,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import BSpline
 
-from shared.errors import ContourTwinError
 from shared.validate import as_float_array
+from twin_server.toolpath.errors import ToolpathError as ToolpathError
 
 Array = NDArray[np.float64]
-
-
-class ToolpathError(ContourTwinError, ValueError):
-    """A toolpath (NURBS data, G-code, JSON body) that breaks a rule; the message says which.
-
-    ``where`` locates the problem for callers that report it apart from the message: a field
-    path of the JSON form (``"tip_mm.3"``), a G-code line (``"line 12"``) or, for the checks of
-    :class:`Nurbs`, the argument (``"knots"``); ``None`` when there is no better place than the
-    whole toolpath.
-    """
-
-    def __init__(self, message: str, *, where: str | None = None) -> None:
-        super().__init__(message)
-        self.where = where
 
 
 def homogeneous(points: Array, weights: Array) -> Array:

@@ -5,24 +5,24 @@ from __future__ import annotations
 import asyncio
 import json
 from collections.abc import AsyncIterator
-from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.responses import Response, StreamingResponse
 
 from twin_server.api.deps import MachineIdPath, MachinesDep
+from twin_server.api.schemas import MachineBody
 
 router = APIRouter(prefix="/machines", tags=["machines"])
 
 
 @router.get("", summary="The configured machines")
-def list_machines(machines: MachinesDep) -> list[dict[str, Any]]:
-    return [machines.describe(m) for m in machines.ids()]
+def list_machines(machines: MachinesDep) -> list[MachineBody]:
+    return [MachineBody.model_validate(machines.describe(m)) for m in machines.ids()]
 
 
 @router.get("/{machine_id}", summary="One machine's configuration")
-def get_machine(machine_id: MachineIdPath, machines: MachinesDep) -> dict[str, Any]:
-    return machines.describe(machine_id)
+def get_machine(machine_id: MachineIdPath, machines: MachinesDep) -> MachineBody:
+    return MachineBody.model_validate(machines.describe(machine_id))
 
 
 @router.get(

@@ -7,20 +7,22 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request, Response
 
-from shared.units import DEG_PER_RAD, M_PER_MM, MM_PER_M, RAD_PER_DEG
-from twin_server.api.deps import ToolpathIdPath, ToolpathServiceDep, UploadDep, WriteAccess
-from twin_server.api.errors import ErrorBody
-from twin_server.api.schemas import InterpolationResult, ToolpathDetail, ToolpathItem
-from twin_server.repositories.toolpaths import ToolpathRecord
-from twin_server.services.interpolation import interpolation_npz
-from twin_server.toolpath.fit import (
-    DEFAULT_CHORD_DEVIATION_M,
-    DEFAULT_ORIENTATION_TOLERANCE_RAD,
-    DEFAULT_TIP_TOLERANCE_M,
+from twin_server.api.deps import (
+    GcodeOptionsDep,
+    ToolpathIdPath,
+    ToolpathServiceDep,
+    UploadDep,
+    WriteAccess,
 )
-from twin_server.toolpath.gcode import GcodeOptions, VectorConvention
-from twin_server.toolpath.loader import ToolpathFormat
-from twin_server.toolpath.schema import NAME_PATTERN
+from twin_server.api.schemas import (
+    NAME_PATTERN,
+    ErrorBody,
+    InterpolationResult,
+    ToolpathDetail,
+    ToolpathFormat,
+    ToolpathItem,
+)
+from twin_server.services.interpolation import interpolation_npz
 
 router = APIRouter(prefix="/toolpaths", tags=["toolpaths"])
 
@@ -62,10 +64,6 @@ class ArraysQuery(StrEnum):
     NPY = "npy"
 
 
-def _item(record: ToolpathRecord) -> ToolpathItem:
-    return ToolpathItem.model_validate({k: v for k, v in record.items() if k != "toolpath"})
-
-
 @router.post(
     "",
     status_code=201,
@@ -80,6 +78,7 @@ def create_toolpath(
     service: ToolpathServiceDep,
     request: Request,
     response: Response,
+    options: GcodeOptionsDep,
     format: Annotated[
         ToolpathFormat, Query(description="Source format; auto: JSON by content type or text")
     ] = ToolpathFormat.AUTO,
@@ -89,24 +88,6 @@ def create_toolpath(
             min_length=1, max_length=100, pattern=NAME_PATTERN, description="Name of the toolpath"
         ),
     ] = None,
-    vector_convention: Annotated[
-        VectorConvention, Query(description="Sign of the program's tool vectors (I J K)")
-    ] = VectorConvention.TIP_TO_PIVOT,
-    tolerance_mm: Annotated[
-        float, Query(ge=1e-6, le=1, description="G01 fit: largest tool-tip error, mm")
-    ] = DEFAULT_TIP_TOLERANCE_M * MM_PER_M,
-    orientation_tolerance_deg: Annotated[
-        float,
-        Query(ge=1e-6, le=5, description="G01 and G06.2 A/C fit: largest orientation error, deg"),
-    ] = DEFAULT_ORIENTATION_TOLERANCE_RAD * DEG_PER_RAD,
-    chord_tolerance_mm: Annotated[
-        float,
-        Query(
-            ge=1e-4,
-            le=10,
-            description="G01: largest distance of the smoothed path from a programmed move, mm",
-        ),
-    ] = DEFAULT_CHORD_DEVIATION_M * MM_PER_M,
 ) -> ToolpathItem:
     """Parse and store a toolpath; answers its id and summary. Nothing is stored on error."""
     fmt = format
@@ -115,21 +96,15 @@ def create_toolpath(
     ).lower().endswith(".json")
     if fmt is ToolpathFormat.AUTO and is_json_upload:
         fmt = ToolpathFormat.JSON
-    options = GcodeOptions(
-        vector_convention=vector_convention,
-        tip_tolerance_m=tolerance_mm * M_PER_MM,
-        orientation_tolerance_rad=orientation_tolerance_deg * RAD_PER_DEG,
-        chord_deviation_max_m=chord_tolerance_mm * M_PER_MM,
-    )
     record = service.create(upload.text, fmt, name=name, options=options)
     response.headers["Location"] = str(request.url_for("get_toolpath", toolpath_id=record["id"]))
-    return _item(record)
+    return ToolpathItem.from_record(record)
 
 
 @router.get("", response_model=list[ToolpathItem], summary="List stored toolpaths")
 def list_toolpaths(service: ToolpathServiceDep) -> list[ToolpathItem]:
     """Every stored toolpath (without curves), oldest first."""
-    return [_item(r) for r in service.list()]
+    return [ToolpathItem.from_record(r) for r in service.list()]
 
 
 @router.get(

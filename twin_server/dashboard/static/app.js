@@ -7,6 +7,7 @@ import { mountMachine } from "./machine.js";
 import { mountJobs, mountJob } from "./jobs.js";
 import { mountCompare } from "./compare.js";
 import { mountToolpaths } from "./actions.js";
+import { mountFleet } from "./fleet.js";
 
 const main = document.getElementById("main");
 const banner = document.getElementById("banner");
@@ -61,6 +62,7 @@ const ROUTES = [
   [/^#\/jobs\/([0-9a-f]+)$/, "job", (m) => mountJob(main, ctx, m[1])],
   [/^#\/compare(?:\/([0-9a-f]+))?$/, "compare", (m) => mountCompare(main, ctx, m[1] ?? null)],
   [/^#\/toolpaths$/, "toolpaths", () => mountToolpaths(main, ctx)],
+  [/^#\/fleet$/, "fleet", () => mountFleet(main, ctx)],
 ];
 
 function route() {
