@@ -8,7 +8,7 @@ run through the plant with the rt_controller's per-cycle code (drive limits, fol
 window, command limiter), contour error of every cycle (lead-in and lead-out included), then
 identification from that run (the torque feed-forward a known input) gives the next model.
 This is the code of ``POST /machines/{id}/improve`` without the ADS transport and the database
-(``tests/twin_server/test_improve.py`` runs that with real processes).
+(``tests/twin_server/services/test_improve.py`` runs that with real processes).
 
 Then the cost of the constraint: the last model's plan with the command jerk limits at 1x, 2x
 and 5x the machine file's.

@@ -32,7 +32,7 @@ import numpy as np
 import sqlalchemy as sa
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "twin_server")]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "tests" / "twin_server" / "services")]
 
 from fault_stack import TERMINAL, FaultStack, poll  # noqa: E402
 from pg_cluster import PgCluster  # noqa: E402

@@ -115,7 +115,7 @@ def _sum_read_bytes(conn: pyads.Connection, entries: list[tuple[int, int, int]])
     public ``Connection.read_write`` sends one when given index group 0xF080, the entry count
     as index offset and an array of ``pyads.structs.SAdsSumRequest`` (it sizes the reply from
     the entries; what ``pyads_ex.adsSumReadBytes`` does): this is the one place that relies on
-    that, so a pyads upgrade is checked here (tests/twin_server/test_e2e_jobs.py runs it).
+    that, so a pyads upgrade is checked here (tests/twin_server/services/test_e2e_jobs.py runs it).
     """
     requests = (SAdsSumRequest * len(entries))()
     for request, (group, offset, size) in zip(requests, entries, strict=True):

@@ -21,7 +21,7 @@ from conftest import free_port
 
 from twin_server.demo import Child, DemoError
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 S_CURVE = (ROOT / "twin_server" / "toolpath" / "standard" / "s-curve.json").read_bytes()
 MACHINE = ROOT / "machines" / "well_damped_ac_head.toml"
 PLANT = ROOT / "plants" / "mismatch.toml"

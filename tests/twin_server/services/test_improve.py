@@ -26,7 +26,7 @@ from twin_server.identification.closed_loop import (
 
 pytestmark = pytest.mark.e2e  # starts processes (rt-controller, twin-server)
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 MACHINE_FILE = ROOT / "machines" / "well_damped_ac_head.toml"
 PLANT = ROOT / "plants" / "mismatch.toml"
 TOLERANCE_UM = 10.0
@@ -86,7 +86,7 @@ def test_feed_optimisation_meets_tolerance_measured(
     assert result["predicted_ttp_contour_max_um"] <= TOLERANCE_UM
     assert result["measured_ttp_contour_max_um"] <= TOLERANCE_UM
     # The constrained, friction-compensated plan meets 10 µm at the programmed feed already:
-    # nothing is slowed down (tests/twin_server/test_feed_optimisation.py lowers a feed).
+    # nothing is slowed down (tests/twin_server/planning/test_feed_optimisation.py lowers a feed).
     assert 0.0 <= result["added_time_s"] < 0.5 * result["original_duration_s"]
     assert result["duration_s"] == pytest.approx(
         result["original_duration_s"] + result["added_time_s"], abs=1e-3

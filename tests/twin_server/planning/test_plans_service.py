@@ -19,7 +19,7 @@ from twin_server.repositories.plans import PlanRepository, PlanState
 from twin_server.settings import load_settings
 from twin_server.work import WorkKind, WorkRunner
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 S_CURVE = (ROOT / "twin_server" / "toolpath" / "standard" / "s-curve.json").read_bytes()
 MACHINES = [{"id": "m1", "ams_net_id": "127.0.0.9.1.1", "host": "127.0.0.9", "tcp_port": 9}]
 # No compensation: the build is a fast interpolation plus one simulation.

@@ -24,7 +24,7 @@ from rt_controller.ads.server import serve
 from rt_controller.image import ProcessImage
 from rt_controller.settings import AdsServerSettings
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 READY = "ads server listening on "
 IMAGE_LINE = "created process image "
 CLIENT = AmsNetId.from_str("127.0.0.1.1.1")

@@ -19,7 +19,7 @@ from twin_server.app import create_app
 from twin_server.services.jobs import JobTrace, TracePoints
 from twin_server.settings import load_settings
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 S_CURVE = (ROOT / "twin_server" / "toolpath" / "standard" / "s-curve.json").read_bytes()
 # A controller that is never started: planning needs only the machine file.
 MACHINES = [{"id": "m1", "ams_net_id": "127.0.0.9.1.1", "host": "127.0.0.9", "tcp_port": 9}]

@@ -55,7 +55,7 @@ E = AdsErrorCode
 PLC = INDEXGROUP_DATA
 MS = 1_000_000
 HEARTBEAT = symbol("GVL_Twin.nHeartbeat")
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,7 @@ from ads_server_helpers import free_port
 
 from shared.ads_contract import INDEXGROUP_DATA, symbol
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 HERE = Path(__file__).resolve().parent
 MACHINE = ROOT / "machines" / "well_damped_ac_head.toml"
 PLANT = ROOT / "plants" / "mismatch.toml"

@@ -21,7 +21,7 @@ from shared.ads_contract import SYM_SAMPLE_WRITE_INDEX, StatusFlag, TwinState
 
 pytestmark = pytest.mark.e2e  # starts processes (rt-controller, twin-server)
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 S_CURVE = (ROOT / "twin_server" / "toolpath" / "standard" / "s-curve.json").read_bytes()
 TERMINAL = ("done", "failed", "cancelled")
 

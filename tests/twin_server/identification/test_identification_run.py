@@ -16,7 +16,7 @@ from twin_server.identification.closed_loop import emulator, upload_toolpath
 
 pytestmark = pytest.mark.e2e  # starts processes (rt-controller, twin-server)
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 MACHINE_FILE = ROOT / "machines" / "well_damped_ac_head.toml"
 PLANT = ROOT / "plants" / "mismatch_noisy.toml"
 IDENTIFIABLE_ON_S_CURVE = (Axis.X, Axis.Y, Axis.A, Axis.C)
