@@ -47,7 +47,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,8 +57,10 @@ import numpy as np
 import sqlalchemy as sa
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+SERVICES_TESTS = ROOT / "tests" / "twin_server" / "services"
+sys.path[:0] = [str(ROOT), str(ROOT / "bench"), str(ROOT / "tests"), str(SERVICES_TESTS)]
 
+from fault_stack import poll  # noqa: E402  (the suite's deadline loop, as bench/faults.py)
 from status import RawHttpClient  # noqa: E402  (bench/status.py)
 
 from shared.ads_contract import SYM_SAMPLE_WRITE_INDEX, TwinState  # noqa: E402
@@ -77,19 +79,6 @@ FIRST_HOST = 11
 connection per host)."""
 READY_TIMEOUT_S = 120.0
 JOB_TIMEOUT_S = 300.0
-
-
-def poll(what: str, check: Callable[[], Any], timeout_s: float, every_s: float = 0.05) -> Any:
-    """``check()`` until it returns something truthy; RuntimeError naming ``what`` after
-    ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = check()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"{what}: not reached after {timeout_s:.0f} s")
-        time.sleep(every_s)
 
 
 # ---------------------------------------------------------------------------- processes

@@ -19,6 +19,7 @@ import httpx
 import numpy as np
 from conftest import free_port
 
+from shared.ads_contract import StatusFlag
 from twin_server.demo import Child, DemoError
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -26,8 +27,6 @@ S_CURVE = (ROOT / "twin_server" / "toolpath" / "standard" / "s-curve.json").read
 MACHINE = ROOT / "machines" / "well_damped_ac_head.toml"
 PLANT = ROOT / "plants" / "mismatch.toml"
 TERMINAL = ("done", "failed", "cancelled")
-WATCHDOG = 2
-HOLD_GENERATED = 8
 
 
 def poll(what: str, check: Callable[[], Any], timeout_s: float, every_s: float = 0.05) -> Any:
@@ -212,7 +211,7 @@ class FaultStack:
         data = cls.samples(client, job_id)
         assert data["nCycle"].tolist() == list(range(doc["cycles_planned"]))
         assert doc["cycles_received"] == doc["cycles_planned"] and doc["gaps"] == []
-        assert not np.any(data["nFlags"] & (WATCHDOG | HOLD_GENERATED))
+        assert not np.any(data["nFlags"] & (StatusFlag.WATCHDOG | StatusFlag.HOLD_GENERATED))
         assert doc["report"]["measured"]["ttp_contour_max_um"] > 0
         assert doc["report"]["cycles"] == doc["cycles_planned"]
         return doc
